@@ -1,0 +1,65 @@
+"""The grip-force laws: sign, limits, and the loop behaviour the physics notes predict."""
+
+import pytest
+
+from common.control import (
+    ControlSettings,
+    friction_estimate,
+    grip_step,
+    limit_grip_force,
+    normalized_step,
+    paper_step,
+)
+from common.errors import ConfigError
+
+
+def test_corrected_sign_grips_more_when_phi_is_above_target():
+    assert paper_step(1.0, 0.4, 0.2, 0.3) == pytest.approx(1.06)
+    assert paper_step(1.0, 0.1, 0.2, 0.3) == pytest.approx(0.97)
+    assert normalized_step(2.0, 0.4, 0.2, 2.5) == pytest.approx(3.0)
+
+
+def _settling_time_s(law, gain, mu, f_l0=1.37, f_l1=2.74, period_s=0.04):
+    """Quasi-static loop after the load doubles: time until |phi - 0.2| < 0.02."""
+    s = ControlSettings(law=law, gain=gain, max_rate_n_per_s=1e6, max_grip_force_n=1e3)
+    f_g = f_l0 / (mu * 0.2)
+    for n in range(10_000):
+        phi = f_l1 / (mu * f_g)
+        if abs(phi - 0.2) < 0.02:
+            return n * period_s
+        f_g = grip_step(f_g, phi, period_s, s)
+    return float("inf")
+
+
+def test_paper_law_settling_times_of_the_notes():
+    assert _settling_time_s("paper", 0.3, 1.0) == pytest.approx(12, abs=0.5)
+    assert _settling_time_s("paper", 0.3, 0.8) == pytest.approx(15, abs=0.5)
+    assert _settling_time_s("paper", 0.3, 0.5) == pytest.approx(24, abs=0.5)
+    assert _settling_time_s("paper", 0.3, 0.3) > 34
+
+
+def test_normalized_law_rate_is_independent_of_mu():
+    times = {mu: _settling_time_s("normalized", 2.5, mu) for mu in (0.3, 0.5, 0.8, 1.0)}
+    assert len(set(times.values())) == 1
+    assert times[0.3] <= 0.2
+
+
+def test_limits():
+    s = ControlSettings(min_grip_force_n=0.5, max_grip_force_n=5.0, max_rate_n_per_s=10.0)
+    assert limit_grip_force(9.0, 1.0, 0.04, s) == pytest.approx(1.4)  # rate
+    assert limit_grip_force(0.0, 0.6, 1.0, s) == 0.5  # floor
+    assert limit_grip_force(6.0, 4.9, 1.0, s) == 5.0  # ceiling
+
+
+def test_friction_estimate():
+    assert friction_estimate(1.37, 0.2, 22.8) == pytest.approx(0.3, rel=2e-3)
+    assert friction_estimate(1.0, 0.0, 1.0) is None
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"law": "pid"}, {"phi_target": 1.2}, {"gain": -1}, {"min_grip_force_n": 5, "max_grip_force_n": 1}],
+)
+def test_bad_settings_are_named(kwargs):
+    with pytest.raises(ConfigError, match=next(iter(kwargs))):
+        ControlSettings(**kwargs)
