@@ -1,0 +1,62 @@
+"""Controller decisions: step on valid fresh estimates, hold otherwise, clamp the current."""
+
+import pytest
+
+from common.control import ControlSettings
+from common.errors import ConfigError
+from services.controller.core import GripController, Transmission
+
+MS = 1_000_000
+
+
+def _ctl(**kw):
+    return GripController(ControlSettings(), Transmission(), initial_grip_force_n=2.0, **kw)
+
+
+def test_transmission_round_trip_and_scale():
+    t = Transmission()
+    assert t.newtons_per_amp == pytest.approx(0.0232 * 19 * 0.7 / 0.006)
+    assert t.force_for_current_n(t.current_for_force_a(3.3)) == pytest.approx(3.3)
+
+
+def test_steps_on_valid_estimates_in_the_right_direction():
+    c = _ctl()
+    up = c.on_estimate(0.5, True, 40 * MS, 0.3, 41 * MS)
+    assert up.stepped and up.grip_force_n > 2.0
+    down = c.on_estimate(0.0, True, 80 * MS, 0.0, 81 * MS)
+    assert down.stepped and down.grip_force_n < up.grip_force_n
+    assert up.mu_hat == pytest.approx(0.3 / (0.5 * 2.0))
+
+
+@pytest.mark.parametrize(
+    ("phi", "valid", "stamp_ms", "now_ms", "reason"),
+    [
+        (0.9, False, 40, 41, "invalid_estimate"),
+        (float("nan"), True, 40, 41, "invalid_estimate"),
+        (0.9, True, 40, 200, "stale_estimate"),
+    ],
+)
+def test_holds_on_bad_data(phi, valid, stamp_ms, now_ms, reason):
+    c = _ctl()
+    d = c.on_estimate(phi, valid, stamp_ms * MS, 0.3, now_ms * MS)
+    assert not d.stepped and d.hold_reason == reason and d.grip_force_n == 2.0
+
+
+def test_out_of_order_estimate_is_held():
+    c = _ctl()
+    c.on_estimate(0.3, True, 80 * MS, 0.3, 81 * MS)
+    assert c.on_estimate(0.9, True, 40 * MS, 0.3, 82 * MS).hold_reason == "out_of_order_estimate"
+
+
+def test_current_is_clamped():
+    c = GripController(
+        ControlSettings(max_grip_force_n=200), Transmission(), initial_grip_force_n=150, max_current_a=0.5
+    )
+    assert c.current_a() == 0.5
+
+
+def test_bad_settings():
+    with pytest.raises(ConfigError, match="initial_grip_force_n"):
+        GripController(ControlSettings(), Transmission(), initial_grip_force_n=100)
+    with pytest.raises(ConfigError, match="efficiency"):
+        Transmission(efficiency=1.5)
