@@ -1,0 +1,548 @@
+"""MCAP files of slipgrip recordings: writing, reading back, JSON schemas.
+
+A recording holds one channel per full key (``slipgrip/<rig>/<key>``), message
+encoding ``msgpack`` (the payload exactly as it was on the wire), and a JSON
+schema (schema encoding ``jsonschema``) derived from the message dataclass of
+``common.messages`` for the key. Per message: log time = receive time,
+publish time = the message's ``stamp_ns``, sequence = its ``seq``.
+
+Everything here is plain file I/O with no network, so the recorder, replay,
+plot, export and the offline estimator all share it:
+
+    with RecordingWriter("out.mcap", metadata={"slipgrip": {...}}) as writer:
+        writer.write(key, payload, log_time_ns, publish_time_ns, seq)
+
+    for msg in iter_messages("out.mcap"):          # log-time order
+        msg.key, msg.payload, msg.log_time_ns, msg.publish_time_ns, msg.seq
+
+A file cut short (the writer was killed) is read up to its last complete chunk.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import logging
+import os
+import struct
+import types
+import typing
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+from typing import IO, Any, NamedTuple
+
+import msgpack
+import zstandard
+from mcap.exceptions import EndOfFile, McapError
+from mcap.reader import make_reader
+from mcap.records import Channel, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from common.errors import SlipgripError
+
+log = logging.getLogger(__name__)
+
+MESSAGE_ENCODING = "msgpack"
+SCHEMA_ENCODING = "jsonschema"
+PROFILE = "slipgrip"
+SCHEMA_NAME_PREFIX = "slipgrip."
+# Bounded chunks: at most this many uncompressed bytes are held before a chunk
+# is compressed and written (the age bound is the caller's, see flush()).
+DEFAULT_CHUNK_SIZE_BYTES = 4 * 1024 * 1024
+
+
+class RecordingError(SlipgripError):
+    """A recording could not be written or read (unwritable path, full disk,
+    not an MCAP file, a CRC mismatch)."""
+
+
+class RecordedMessage(NamedTuple):
+    """One message of a recording, as it was on the wire."""
+
+    key: str  # full key, slipgrip/<rig>/<key>
+    payload: bytes  # msgpack, byte-identical to what was received
+    log_time_ns: int  # receive time, CLOCK_REALTIME ns
+    publish_time_ns: int  # the message's stamp_ns
+    seq: int  # the message's seq
+
+
+# --- JSON schemas ----------------------------------------------------------------------
+
+
+def _json_type(hint: Any) -> dict[str, Any]:
+    """JSON schema of one Python type hint (the subset used by common.messages)."""
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        options = [_json_type(arg) for arg in args]
+        return options[0] if len(options) == 1 else {"anyOf": options}
+    if hint is type(None):
+        return {"type": "null"}
+    if hint is bool:
+        return {"type": "boolean"}
+    if hint is int:
+        return {"type": "integer"}
+    if hint is float:
+        return {"type": "number"}
+    if hint is str:
+        return {"type": "string"}
+    if hint in (bytes, bytearray):
+        # msgpack bin; in a JSON rendering it is base64 text
+        return {"type": "string", "contentEncoding": "base64"}
+    if origin in (list, tuple) or hint in (list, tuple):
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            item_types = [_json_type(arg) for arg in args]
+            first = item_types[0]
+            items = first if all(t == first for t in item_types) else {}
+            return {"type": "array", "items": items, "minItems": len(args), "maxItems": len(args)}
+        return {"type": "array", "items": _json_type(args[0]) if args else {}}
+    if origin is dict or hint is dict:
+        value = _json_type(args[1]) if len(args) == 2 else {}
+        return {"type": "object", "additionalProperties": value}
+    if hint is typing.Any:
+        return {}
+    return {}
+
+
+def json_schema_for(cls: type) -> dict[str, Any]:
+    """JSON schema (draft 2020-12) of a message dataclass as encoded on the wire.
+
+    ``v`` (the schema version written by ``encode``) is added; every field is
+    required except the nullable ones (as ``common.messages.decode`` checks). Raises TypeError if ``cls`` is not a dataclass.
+    """
+    if not dataclasses.is_dataclass(cls):
+        raise TypeError(f"{cls!r} is not a dataclass")
+    hints = typing.get_type_hints(cls)
+    properties: dict[str, Any] = {"v": {"type": "integer"}}
+    required = ["v"]
+    for field in dataclasses.fields(cls):
+        if not field.init or field.name.startswith("_"):
+            continue
+        properties[field.name] = _json_type(hints.get(field.name, Any))
+        hint = hints.get(field.name, Any)
+        nullable = type(None) in typing.get_args(hint) or hint is type(None)
+        if not nullable:  # the contract: every field is required except the nullable ones
+            required.append(field.name)
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": SCHEMA_NAME_PREFIX + cls.__name__,
+        "type": "object",
+        "properties": properties,
+        "required": required,
+    }
+
+
+def message_type_for_key(full_key: str) -> type | None:
+    """The message dataclass of a full key, or None when the key is not one of ours.
+
+    Uses ``common.keys.message_type_for`` on the part after ``slipgrip/<rig>/``.
+    """
+    try:
+        from common import keys
+    except ImportError:  # no common/keys.py: record without schemas
+        return None
+    try:
+        cls: type | None = keys.message_type_for(full_key)
+    except (ImportError, ValueError):  # common/messages.py not there yet, or a bad key
+        return None
+    return cls
+
+
+def schema_for_key(full_key: str) -> tuple[str, bytes] | None:
+    """(schema name, JSON schema bytes) of a full key, or None if it has no known type."""
+    cls = message_type_for_key(full_key)
+    if cls is None:
+        return None
+    data = json.dumps(json_schema_for(cls), sort_keys=True).encode()
+    return SCHEMA_NAME_PREFIX + cls.__name__, data
+
+
+# --- header decoding ----------------------------------------------------------------------
+
+
+def read_header(payload: bytes) -> tuple[int, int]:
+    """``(seq, stamp_ns)`` of a msgpack message, decoding only those two fields.
+
+    Stops at the first map entries when the encoder writes them first (it
+    does); the rest of the payload (a frame's pixels) is not touched. Raises
+    ValueError when the payload is not a msgpack map with integer seq and stamp_ns.
+    """
+    unpacker = msgpack.Unpacker(io.BytesIO(payload), read_size=256, raw=False)
+    try:
+        count = unpacker.read_map_header()
+        seq = stamp_ns = None
+        for _ in range(count):
+            name = unpacker.unpack()
+            if name == "seq":
+                seq = unpacker.unpack()
+            elif name == "stamp_ns":
+                stamp_ns = unpacker.unpack()
+            else:
+                unpacker.skip()
+            if seq is not None and stamp_ns is not None:
+                break
+    except (msgpack.UnpackException, ValueError, TypeError) as err:
+        raise ValueError(f"not a msgpack map: {err}") from err
+    if type(seq) is not int or type(stamp_ns) is not int:
+        raise ValueError(f"seq and stamp_ns must be integers, got {seq!r} and {stamp_ns!r}")
+    return seq, stamp_ns
+
+
+# --- writing ------------------------------------------------------------------------------
+
+
+class RecordingWriter:
+    """Writes a slipgrip recording: one channel per full key, zstd chunks.
+
+    ``path`` is a file name or a binary stream. ``metadata`` records
+    (name -> {str: str}) are written at the start, so they survive a kill.
+    Raises RecordingError when the file cannot be created or written (the
+    cause, e.g. ENOSPC, is chained).
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str] | IO[bytes],
+        *,
+        chunk_size_bytes: int = DEFAULT_CHUNK_SIZE_BYTES,
+        metadata: dict[str, dict[str, str]] | None = None,
+        schema_for: Callable[[str], tuple[str, bytes] | None] = schema_for_key,
+        message_encoding: str = MESSAGE_ENCODING,
+    ) -> None:
+        if chunk_size_bytes <= 0:
+            raise ValueError(f"chunk_size_bytes must be > 0, got {chunk_size_bytes}")
+        self.path = path if isinstance(path, (str, os.PathLike)) else getattr(path, "name", "")
+        self._own_stream = isinstance(path, (str, os.PathLike))
+        try:
+            self._stream: IO[bytes] = (
+                open(path, "wb") if isinstance(path, (str, os.PathLike)) else path  # noqa: SIM115
+            )
+        except OSError as err:
+            raise RecordingError(f"cannot create {path}: {err.strerror or err}") from err
+        self._writer = Writer(
+            self._stream,
+            chunk_size=chunk_size_bytes,
+            compression=CompressionType.ZSTD,
+            enable_crcs=True,
+            enable_data_crcs=True,
+        )
+        self._schema_for = schema_for
+        self._message_encoding = message_encoding
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._closed = False
+        self.message_count = 0
+        self._guard(lambda: self._writer.start(profile=PROFILE))
+        for name, data in (metadata or {}).items():
+            self.add_metadata(name, data)
+        self.flush()  # the header and metadata reach the file now: a bad path fails here
+
+    def _guard(self, action: Callable[[], object]) -> None:
+        try:
+            action()
+        except OSError as err:
+            raise RecordingError(f"cannot write {self.path}: {err.strerror or err}") from err
+
+    def _channel_id(self, key: str) -> int:
+        channel_id = self._channels.get(key)
+        if channel_id is not None:
+            return channel_id
+        schema_id = 0
+        schema = self._schema_for(key)
+        if schema is not None:
+            name, data = schema
+            schema_id = self._schemas.get(name, 0)
+            if not schema_id:
+                schema_id = self._writer.register_schema(name, SCHEMA_ENCODING, data)
+                self._schemas[name] = schema_id
+        channel_id = self._writer.register_channel(key, self._message_encoding, schema_id)
+        self._channels[key] = channel_id
+        return channel_id
+
+    def write(
+        self, key: str, payload: bytes, log_time_ns: int, publish_time_ns: int, seq: int
+    ) -> None:
+        """Append one message on ``key`` (a full key); times in ns. Raises RecordingError."""
+        if self._closed:
+            raise RecordingError(f"{self.path} is closed")
+        channel_id = self._channel_id(key)
+        self._guard(
+            lambda: self._writer.add_message(
+                channel_id,
+                log_time=log_time_ns,
+                data=payload,
+                publish_time=publish_time_ns,
+                sequence=seq & 0xFFFFFFFF,  # the MCAP field is uint32
+            )
+        )
+        self.message_count += 1
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """A metadata record (string values only). Raises RecordingError."""
+        clean = {str(k): str(v) for k, v in data.items()}
+        self._guard(lambda: self._writer.add_metadata(name, clean))
+
+    def flush(self) -> None:
+        """Close the chunk in progress and hand everything to the OS, so a kill
+        after this loses nothing written before it. Raises RecordingError."""
+
+        def _flush() -> None:
+            self._writer.flush()
+            self._stream.flush()
+
+        self._guard(_flush)
+
+    def close(self) -> None:
+        """Write the summary, the indexes and the footer, and close the file."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._guard(self._writer.finish)
+            self._guard(self._stream.flush)
+        finally:
+            if self._own_stream:
+                self._stream.close()
+
+    def abandon(self) -> None:
+        """Close the file without finishing it (after a write error)."""
+        self._closed = True
+        if self._own_stream:
+            try:
+                self._stream.close()
+            except OSError as err:
+                log.debug("closing %s after an error: %s", self.path, err)
+
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if exc[0] is None:
+            self.close()
+        else:
+            self.abandon()
+
+
+# --- reading ------------------------------------------------------------------------------
+
+
+KeyFilter = Callable[[str], bool]
+
+
+def key_filter(key_expr: str | None) -> KeyFilter:
+    """A predicate on full keys from a zenoh key expression (``None``: every key)."""
+    if not key_expr:
+        return lambda key: True
+    import zenoh
+
+    expr = zenoh.KeyExpr(key_expr)
+    cache: dict[str, bool] = {}
+
+    def matches(key: str) -> bool:
+        hit = cache.get(key)
+        if hit is None:
+            hit = cache[key] = expr.intersects(zenoh.KeyExpr(key))
+        return hit
+
+    return matches
+
+
+def is_complete(path: str | os.PathLike[str]) -> bool:
+    """True when the file ends with an MCAP footer and magic (it was finished)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            size = f.tell()
+            if size < 8 + 29:
+                return False
+            f.seek(size - 8)
+            return f.read(8) == b"\x89MCAP0\r\n"
+    except OSError as err:
+        raise RecordingError(f"cannot read {path}: {err.strerror or err}") from err
+
+
+_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _complete_prefix_size(f: IO[bytes], size: int) -> int:
+    """Bytes from the start of ``f`` up to the end of its last complete record.
+
+    Walks the record headers (opcode, length) of the data section; a record
+    whose length runs past the end of the file is the one a kill cut off.
+    """
+    pos = len(_MAGIC)
+    while pos + 9 <= size:
+        f.seek(pos)
+        header = f.read(9)
+        length = struct.unpack_from("<Q", header, 1)[0]
+        if pos + 9 + length > size:
+            break
+        pos += 9 + length
+    return min(pos, size)
+
+
+class _Prefix(io.RawIOBase):
+    """The first ``limit`` bytes of a binary file, as a readable stream."""
+
+    def __init__(self, f: IO[bytes], limit: int) -> None:
+        self._f = f
+        self._left = limit
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, buffer: Any) -> int:
+        n = min(len(buffer), self._left)
+        if n <= 0:
+            return 0
+        data = self._f.read(n)
+        buffer[: len(data)] = data
+        self._left -= len(data)
+        return len(data)
+
+
+def _stream_records(path: str | os.PathLike[str], validate_crcs: bool) -> Iterator[Any]:
+    """Records of a file in file order; a record cut off at the end (a killed
+    writer) and everything after it is left out."""
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        if f.read(len(_MAGIC)) != _MAGIC:
+            raise RecordingError(f"{path}: not an MCAP file")
+        complete = is_complete(path)
+        limit = size if complete else _complete_prefix_size(f, size)
+        f.seek(0)
+        reader = StreamReader(
+            io.BufferedReader(_Prefix(f, limit), buffer_size=1 << 20),
+            validate_crcs=validate_crcs,
+        )
+        try:
+            yield from reader.records
+        except EndOfFile:
+            if complete:
+                raise
+            log.info("%s ends without a footer (cut short); read up to byte %s of %s",
+                     path, limit, size)
+
+
+def iter_messages(
+    path: str | os.PathLike[str],
+    *,
+    keys: str | KeyFilter | None = None,
+    validate_crcs: bool = True,
+) -> Iterator[RecordedMessage]:
+    """The messages of a recording in log-time order, optionally only some keys.
+
+    ``keys`` is a zenoh key expression or a predicate on full keys. A finished
+    file is read through its index; a file cut short (killed writer) is read
+    sequentially up to its last complete chunk, in file order (the recorder
+    writes in log-time order). Raises RecordingError for a file that is not
+    MCAP or fails a CRC check.
+    """
+    wanted = keys if callable(keys) else key_filter(keys)
+    try:
+        if is_complete(path):
+            with open(path, "rb") as f:
+                reader = make_reader(f, validate_crcs=validate_crcs)
+                for _schema, channel, message in reader.iter_messages(
+                    topics=None, log_time_order=True
+                ):
+                    if wanted(channel.topic):
+                        yield _recorded(channel, message)
+            return
+        channels: dict[int, Channel] = {}
+        for record in _stream_records(path, validate_crcs):
+            if isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Message):
+                channel = channels.get(record.channel_id)
+                if channel is not None and wanted(channel.topic):
+                    yield _recorded(channel, record)
+    except (McapError, ValueError, struct.error, zstandard.ZstdError) as err:
+        # CRCValidationError is a ValueError; a corrupt chunk fails zstd
+        raise RecordingError(f"{path}: {err}") from err
+
+
+def _recorded(channel: Channel, message: Message) -> RecordedMessage:
+    return RecordedMessage(
+        channel.topic, bytes(message.data), message.log_time, message.publish_time,
+        message.sequence,
+    )
+
+
+def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:
+    """Every metadata record of a recording, name -> {key: value}; a later
+    record of the same name updates the earlier one. Works on files cut short."""
+    out: dict[str, dict[str, str]] = {}
+    try:
+        records: Iterable[Any] = _stream_records(path, validate_crcs=False)
+        for record in records:
+            if isinstance(record, Metadata):
+                out.setdefault(record.name, {}).update(record.metadata)
+    except (McapError, ValueError, struct.error, zstandard.ZstdError) as err:
+        raise RecordingError(f"{path}: {err}") from err
+    return out
+
+
+class FileCheck(NamedTuple):
+    """What ``check_file`` found."""
+
+    complete: bool  # finished with summary and footer
+    message_counts: dict[str, int]  # per full key
+    schemas: dict[str, tuple[str, str]]  # full key -> (schema name, schema encoding)
+    encodings: dict[str, str]  # full key -> message encoding
+
+
+def check_file(path: str | os.PathLike[str]) -> FileCheck:
+    """Read a whole file with every CRC checked (chunks and data section).
+
+    Raises RecordingError when the file is not valid MCAP or a CRC fails.
+    """
+    counts: dict[str, int] = {}
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    footer_seen = False
+    try:
+        for record in _stream_records(path, validate_crcs=True):
+            if isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Message):
+                topic = channels[record.channel_id].topic
+                counts[topic] = counts.get(topic, 0) + 1
+            elif isinstance(record, Footer):
+                footer_seen = True
+    except (McapError, ValueError, KeyError, struct.error, zstandard.ZstdError) as err:
+        raise RecordingError(f"{path}: {err}") from err
+    if footer_seen:
+        # the indexed reader must agree with the sequential one
+        try:
+            with open(path, "rb") as f:
+                reader = make_reader(f, validate_crcs=True)
+                summary = reader.get_summary()
+        except (McapError, ValueError) as err:
+            raise RecordingError(f"{path}: summary unreadable: {err}") from err
+        if summary is None or summary.statistics is None:
+            raise RecordingError(f"{path}: finished file without statistics")
+        if summary.statistics.message_count != sum(counts.values()):
+            raise RecordingError(
+                f"{path}: statistics say {summary.statistics.message_count} messages, "
+                f"the file holds {sum(counts.values())}"
+            )
+    schema_of = {
+        ch.topic: (schemas[ch.schema_id].name, schemas[ch.schema_id].encoding)
+        for ch in channels.values()
+        if ch.schema_id in schemas
+    }
+    encodings = {ch.topic: ch.message_encoding for ch in channels.values()}
+    return FileCheck(footer_seen, counts, schema_of, encodings)
+
+
+def recording_path(path: str) -> Path:
+    """``path`` as a Path, with a clear error when it does not exist."""
+    p = Path(path)
+    if not p.is_file():
+        raise RecordingError(f"no such recording: {path}")
+    return p
