@@ -1,0 +1,386 @@
+"""A simulated ATI Net CAN OEM board that answers the protocol on any python-can bus.
+
+It is a first-class backend: the real driver (:mod:`services.force.device`)
+talks to it exactly as to the board, over ``virtual``, ``remote`` (the
+loopback server) or SocketCAN. Its wrench comes from a *force source*, a
+callable ``source(time_s) -> [fx, fy, fz, tx, ty, tz]`` (N, N*m; three values
+mean zero torque) called once per strain-gauge request with the CLOCK_REALTIME
+time in seconds; the simulated rig passes one that reads its state, a test a
+:func:`constant` or :func:`scripted` one.
+
+The gauges it reports are ``offset + inverse(matrix) @ (wrench / SI per count)``
+plus Gaussian noise, rounded and saturated to signed 16 bits, so the driver's
+``matrix @ (gauges - bias) / counts`` recovers the wrench within one count.
+
+Standalone::
+
+    python -m services.force.simulated --can-interface remote \\
+        --can-channel ws://127.0.0.1:PORT/ [--force-n fx,fy,fz] [--torque-nm tx,ty,tz]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from types import FrameType, TracebackType
+
+import can
+import numpy as np
+
+from common.canbus import add_can_args, open_bus
+from services.force import netcanoem as table
+from services.force import protocol
+from services.force.netcanoem import Opcode
+from services.force.protocol import Calibration, FirmwareVersion, ProtocolError
+
+log = logging.getLogger(__name__)
+
+ForceSource = Callable[[float], Sequence[float]]
+#: A hook that may drop, alter or add reply frames (tests: missing replies,
+#: wrong lengths, stray IDs); gets the request and the replies, returns what to send.
+ReplyFilter = Callable[[can.Message, list[can.Message]], list[can.Message]]
+
+#: A realistic, non-diagonal Nano-class calibration matrix (rows Fx Fy Fz Tx Ty
+#: Tz, columns SG0..SG5), scaled for 1,000,000 counts per N and per N*m: the
+#: force rows combine gauge pairs with cross-talk, the torque rows are smaller.
+DEFAULT_MATRIX: tuple[tuple[float, ...], ...] = (
+    (12.4, -35.7, -6.1, 1641.3, -21.8, -1622.9),
+    (-27.5, 1889.2, 14.3, -948.6, 8.9, -957.1),
+    (2231.8, -18.6, 2254.2, -29.4, 2219.7, -33.8),
+    (-1.9, 26.4, -41.7, -12.6, 43.5, -11.8),
+    (48.9, -1.2, -24.6, 21.3, -25.8, -20.7),
+    (0.8, 26.1, 1.3, 25.4, 0.6, 26.3),
+)
+#: Unloaded gauge readings (counts): what a tare removes.
+DEFAULT_OFFSET_COUNTS: tuple[int, ...] = (118, -342, 57, 83, -209, 16)
+
+
+def constant(wrench: Sequence[float]) -> ForceSource:
+    """A source that always returns ``wrench`` (3 or 6 values, N and N*m)."""
+    fixed = _six(wrench)
+    return lambda _time_s: fixed
+
+
+def scripted(segments: Sequence[tuple[int, Sequence[float]]]) -> ForceSource:
+    """A source that plays ``(n_requests, wrench)`` segments in order, one call per
+    strain-gauge request; the last wrench holds for ever. ``n_requests`` of the
+    last segment is ignored."""
+    if not segments:
+        raise ValueError("scripted() needs at least one segment")
+    plan = [(int(n), _six(w)) for n, w in segments]
+    calls = 0
+    lock = threading.Lock()
+
+    def source(_time_s: float) -> Sequence[float]:
+        nonlocal calls
+        with lock:
+            index = calls
+            calls += 1
+        for n, wrench in plan[:-1]:
+            if index < n:
+                return wrench
+            index -= n
+        return plan[-1][1]
+
+    return source
+
+
+def _six(wrench: Sequence[float]) -> tuple[float, ...]:
+    values = tuple(float(v) for v in wrench)
+    if len(values) == 3:
+        values += (0.0, 0.0, 0.0)
+    if len(values) != 6:
+        raise ValueError(f"a wrench has 3 (force) or 6 values, got {len(values)}")
+    return values
+
+
+@dataclass
+class SimulatedBoardConfig:
+    """What the simulated board reports; defaults are a Nano-class sensor in SI units."""
+
+    base_id: int = table.DEFAULT_BASE_ID
+    matrix: Sequence[Sequence[float]] = DEFAULT_MATRIX
+    counts_per_force: int = table.DEFAULT_COUNTS_PER_UNIT
+    counts_per_torque: int = table.DEFAULT_COUNTS_PER_UNIT
+    force_unit: int = table.FORCE_UNIT_N
+    torque_unit: int = table.TORQUE_UNIT_NM
+    serial: str = "FT24117"
+    firmware: FirmwareVersion = field(default_factory=lambda: FirmwareVersion(3, 2, 7))
+    #: Calibration indices the board holds (SET_CALIBRATION echoes only these).
+    calibrations: tuple[int, ...] = (0,)
+    offset_counts: Sequence[int] = DEFAULT_OFFSET_COUNTS
+    noise_counts: float = 0.0
+    seed: int | None = None
+
+
+class SimulatedNetCanOem:
+    """The simulated board: answers requests on ``bus`` from its own thread.
+
+    ``status`` (the status word of every strain-gauge reply) and ``source`` may
+    be set at any time; ``reply_filter`` lets a test drop or alter replies. A
+    board whose firmware is older than
+    :data:`~services.force.netcanoem.COUNTS_PER_UNIT_MIN_FIRMWARE` ignores
+    READ_COUNTS_PER_UNIT and is scaled for 1,000,000 counts per unit.
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        config: SimulatedBoardConfig | None = None,
+        source: ForceSource | None = None,
+        *,
+        reply_filter: ReplyFilter | None = None,
+    ) -> None:
+        self.config = config or SimulatedBoardConfig()
+        cfg = self.config
+        self._bus = bus
+        self._ids = protocol.sensor_ids(cfg.base_id)
+        self._counts_supported = cfg.firmware.reports_counts_per_unit
+        counts_force = (
+            cfg.counts_per_force if self._counts_supported else table.DEFAULT_COUNTS_PER_UNIT
+        )
+        counts_torque = (
+            cfg.counts_per_torque if self._counts_supported else table.DEFAULT_COUNTS_PER_UNIT
+        )
+        # The board sends float32; compute with exactly what the driver will read.
+        matrix32 = np.asarray(cfg.matrix, dtype=np.float32).astype(np.float64)
+        self.calibration = Calibration(
+            matrix32, counts_force, counts_torque, cfg.force_unit, cfg.torque_unit
+        )
+        self._offset = np.asarray(cfg.offset_counts, dtype=np.float64)
+        if self._offset.shape != (6,):
+            raise ValueError(f"offset_counts needs 6 values, got {len(cfg.offset_counts)}")
+        self._rng = np.random.default_rng(cfg.seed)
+        self.source: ForceSource = source or constant((0.0,) * 6)
+        self.reply_filter = reply_filter
+        self.status = 0
+        self.active_calibration = cfg.calibrations[0]
+        self.requests = 0
+        self.sg_requests = 0
+        self.ignored_frames = 0
+        self.resets = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # --- answering ----------------------------------------------------------------
+
+    def gauges_for(self, wrench_si: Sequence[float]) -> tuple[int, ...]:
+        """The gauge counts the board reports for a wrench (N, N*m), noise included."""
+        raw = self._offset + self.calibration.gauges_for(_six(wrench_si))
+        if self.config.noise_counts > 0:
+            raw = raw + self._rng.normal(0.0, self.config.noise_counts, 6)
+        clipped = np.clip(np.rint(raw), -32768, 32767)
+        return tuple(int(v) for v in clipped)
+
+    def handle(self, msg: can.Message) -> list[can.Message]:
+        """The reply frames to one received frame (empty for frames not for us)."""
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            return []
+        if msg.arbitration_id not in self._ids:
+            return []
+        _, opcode = protocol.split_id(msg.arbitration_id)
+        command = table.COMMANDS.get(opcode)
+        if command is None:
+            self.ignored_frames += 1
+            return []
+        try:
+            values = protocol.decode_request(command, bytes(msg.data))
+        except ProtocolError as err:
+            self.ignored_frames += 1
+            log.debug("simulated board ignores frame: %s", err)
+            return []
+        self.requests += 1
+        replies = self._answer(command.opcode, values)
+        if self.reply_filter is not None:
+            replies = self.reply_filter(msg, replies)
+        return replies
+
+    def _answer(self, opcode: Opcode, values: tuple[int, ...]) -> list[can.Message]:
+        cfg, base = self.config, self.config.base_id
+        if opcode == Opcode.READ_SG:
+            self.sg_requests += 1
+            wrench = self.source(time.time())
+            return protocol.encode_sg(base, self.status, self.gauges_for(wrench))
+        if opcode == Opcode.READ_MATRIX:
+            (axis,) = values
+            if axis > 5:
+                return []
+            return protocol.encode_matrix_row(base, self.calibration.matrix[axis])
+        if opcode == Opcode.READ_SERIAL:
+            return [protocol.encode_serial(base, cfg.serial)]
+        if opcode == Opcode.SET_CALIBRATION:
+            (index,) = values
+            if index in cfg.calibrations:
+                self.active_calibration = index
+            return [protocol.encode_reply(base, table.SET_CALIBRATION, 0, self.active_calibration)]
+        if opcode == Opcode.READ_COUNTS_PER_UNIT:
+            if not self._counts_supported:
+                return []
+            cal = self.calibration
+            return [
+                protocol.encode_reply(
+                    base,
+                    table.READ_COUNTS_PER_UNIT,
+                    0,
+                    cal.counts_per_force,
+                    cal.counts_per_torque,
+                )
+            ]
+        if opcode == Opcode.READ_UNIT_CODES:
+            return [
+                protocol.encode_reply(
+                    base, table.READ_UNIT_CODES, 0, cfg.force_unit, cfg.torque_unit
+                )
+            ]
+        if opcode == Opcode.READ_DIAGNOSTIC_ADC:
+            return [protocol.encode_reply(base, table.READ_DIAGNOSTIC_ADC, 0, 2048)]
+        if opcode == Opcode.RESET:
+            self.resets += 1
+            self.active_calibration = cfg.calibrations[0]
+            return []
+        if opcode == Opcode.READ_FIRMWARE:
+            return [protocol.encode_firmware(base, cfg.firmware)]
+        return []
+
+    # --- the thread ----------------------------------------------------------------
+
+    def start(self) -> SimulatedNetCanOem:
+        """Start answering on the bus (a daemon thread); returns self."""
+        if self._thread is not None:
+            raise RuntimeError("simulated board already started")
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="sim-netcanoem", daemon=True)
+        self._thread.start()
+        return self
+
+    def run_forever(self) -> None:
+        """Answer on the bus in the calling thread until :meth:`stop`."""
+        self._run()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self._bus.recv(0.1)
+            except can.CanError as err:
+                log.warning("simulated board: receive failed: %s", err)
+                if self._stop.wait(0.1):
+                    break
+                continue
+            if msg is None:
+                continue
+            for reply in self.handle(msg):
+                try:
+                    self._bus.send(reply)
+                except can.CanError as err:
+                    log.warning("simulated board: send failed: %s", err)
+
+    def stop(self) -> None:
+        """Stop answering and join the thread (the bus stays open: the caller owns it)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+
+    def __enter__(self) -> SimulatedNetCanOem:
+        return self.start()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop()
+
+
+# --- standalone ------------------------------------------------------------------------
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected three numbers a,b,c, got {text!r}") from err
+    if len(values) != 3:
+        raise argparse.ArgumentTypeError(f"expected three numbers a,b,c, got {text!r}")
+    return values
+
+
+def _int_auto(text: str) -> int:
+    return int(text, 0)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m services.force.simulated",
+        description="A simulated ATI Net CAN OEM F/T board answering on a python-can bus.",
+    )
+    add_can_args(parser)
+    parser.add_argument(
+        "--base-id",
+        type=_int_auto,
+        default=table.DEFAULT_BASE_ID,
+        help="board base ID, 0x00..0x7f (default 0x7f)",
+    )
+    parser.add_argument(
+        "--force-n",
+        type=_floats,
+        default=(0.0, 0.0, 0.0),
+        help="constant force fx,fy,fz in N (default 0,0,0)",
+    )
+    parser.add_argument(
+        "--torque-nm",
+        type=_floats,
+        default=(0.0, 0.0, 0.0),
+        help="constant torque tx,ty,tz in N*m (default 0,0,0)",
+    )
+    parser.add_argument(
+        "--noise-counts",
+        type=float,
+        default=0.0,
+        help="Gaussian gauge noise, standard deviation in counts (default 0)",
+    )
+    parser.add_argument(
+        "--status", type=_int_auto, default=0, help="status word to report, e.g. 0x8040 (default 0)"
+    )
+    parser.add_argument("--serial", default="FT24117", help="serial number (8 ASCII max)")
+    parser.add_argument("--log-level", default="INFO")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the simulated board until SIGINT/SIGTERM; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(message)s")
+    config = SimulatedBoardConfig(
+        base_id=args.base_id, noise_counts=args.noise_counts, serial=args.serial
+    )
+    bus = open_bus(args)
+    try:
+        board = SimulatedNetCanOem(
+            bus, config, constant(tuple(args.force_n) + tuple(args.torque_nm))
+        )
+        board.status = args.status
+
+        def _on_signal(signum: int, _frame: FrameType | None) -> None:
+            log.info("signal %s: stopping", signum)
+            board.stop()
+
+        signal.signal(signal.SIGINT, _on_signal)
+        signal.signal(signal.SIGTERM, _on_signal)
+        log.info(
+            "simulated Net CAN OEM board, base ID %#x, on %s", config.base_id, bus.channel_info
+        )
+        board.run_forever()
+    finally:
+        bus.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
