@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import http.client
 import logging
 import os
 import socket
@@ -207,6 +208,21 @@ def _free_tcp_port() -> int:
         return port
 
 
+def _is_can_remote_server(port: int) -> bool:
+    """Whether a python-can-remote server answers HTTP on 127.0.0.1:port (its
+    ``Server`` header names python-can), so a stranger on the port does not count."""
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=0.5)
+    try:
+        conn.request("GET", "/slipgrip-probe")
+        response = conn.getresponse()
+        response.read()
+        return "python-can" in (response.getheader("Server") or "")
+    except (OSError, http.client.HTTPException):
+        return False
+    finally:
+        conn.close()
+
+
 class LoopbackCanServer:
     """A python-can-remote server on 127.0.0.1: a CAN bus for separate processes.
 
@@ -218,7 +234,7 @@ class LoopbackCanServer:
         with LoopbackCanServer() as server:
             bus = open_bus(server.settings)
 
-    ``start()`` returns once the server accepts TCP connections (polled, with
+    ``start()`` returns once the server answers on its port (polled, with
     ``start_timeout_s``); it raises :class:`~common.errors.DeviceError` when
     the server exits or does not listen in time (after ``attempts`` tries on
     fresh ports). ``stop()`` terminates it (then kills it after 5 s).
@@ -312,11 +328,10 @@ class LoopbackCanServer:
                 error = f"exited with code {proc.returncode}: {self._tail(log_file)}"
                 log_file.close()
                 return error
-            try:
-                with socket.create_connection(("127.0.0.1", port), timeout=0.5):
-                    pass
-            except OSError:
+            if not _is_can_remote_server(port):
                 time.sleep(0.02)  # poll interval of the condition, not a wait for the peer
+                continue
+            if proc.poll() is not None:  # someone else answered on that port
                 continue
             self._proc, self._log_file = proc, log_file
             return None
