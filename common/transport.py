@@ -1,0 +1,115 @@
+"""The connection flags every slipgrip program takes, and the zenoh.Config they make.
+
+In the manner of zenoh-python's examples/common: one function adds the flags, one
+turns them into a config. With no flags a program is a zenoh peer on 127.0.0.1 only:
+it listens on a free loopback port, multicast scouting is off and gossip scouting is
+on, so peers that reach one another (``--connect``) learn about the rest.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Iterable
+
+import zenoh
+
+from common.errors import ConfigError
+from common.keys import DEFAULT_RIG, prefix
+
+MODES = ("peer", "client", "router")
+DEFAULT_LISTEN = "tcp/127.0.0.1:0"  # a free loopback port, chosen by the OS
+
+
+def add_common_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add ``--rig --mode --connect --listen --zenoh-config --config --log-level`` to
+    ``parser`` and return it."""
+    group = parser.add_argument_group("rig and transport")
+    group.add_argument("--rig", default=DEFAULT_RIG, help="rig name, keys under slipgrip/<rig>/ (default %(default)s)")
+    group.add_argument("--mode", choices=MODES, default="peer", help="zenoh mode (default %(default)s)")
+    group.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    group.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help=f"zenoh endpoint to listen on (repeatable; default {DEFAULT_LISTEN} unless --mode client)",
+    )
+    group.add_argument("--zenoh-config", metavar="FILE", help="zenoh json5 config file; the flags above override it")
+    group.add_argument("--config", metavar="RIG_TOML", help="rig settings file (rig.toml)")
+    group.add_argument(
+        "--log-level",
+        default="INFO",
+        choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+        help="log level (default %(default)s)",
+    )
+    return parser
+
+
+def _check_endpoints(flag: str, endpoints: Iterable[str]) -> list[str]:
+    out = []
+    for ep in endpoints:
+        proto, sep, addr = ep.partition("/")
+        if not sep or not proto or not addr:
+            raise ConfigError(f"{flag} {ep!r}: expected an endpoint such as tcp/127.0.0.1:7447")
+        out.append(ep)
+    return out
+
+
+def zenoh_config(
+    mode: str = "peer",
+    connect: Iterable[str] = (),
+    listen: Iterable[str] | None = None,
+    config_file: str | None = None,
+) -> zenoh.Config:
+    """A zenoh.Config from explicit settings (what ``zenoh_config_from_args`` calls).
+
+    Without ``config_file``: ``mode``, multicast scouting off, gossip on, listen on
+    ``listen`` (default ``tcp/127.0.0.1:0``; none for a client) and connect to
+    ``connect``. With ``config_file`` the file is the base and only the settings
+    given here override it (``mode`` always; ``connect``/``listen`` when non-empty).
+    Raises ConfigError on a bad mode, endpoint or file.
+    """
+    if mode not in MODES:
+        raise ConfigError(f"--mode {mode!r}: must be one of {', '.join(MODES)}")
+    connect = _check_endpoints("--connect", connect)
+    listen_list = None if listen is None else _check_endpoints("--listen", listen)
+    if config_file is not None:
+        try:
+            conf = zenoh.Config.from_file(config_file)
+        except Exception as err:  # zenoh raises its own ZError for a missing or bad file
+            raise ConfigError(f"--zenoh-config {config_file!r}: {err}") from err
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("scouting/gossip/enabled", "true")
+        if not listen_list and mode != "client":
+            listen_list = [DEFAULT_LISTEN]
+        if mode == "client" and not connect:
+            raise ConfigError("--mode client needs --connect ENDPOINT (a router or peer to talk through)")
+    conf.insert_json5("mode", json.dumps(mode))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen_list:
+        conf.insert_json5("listen/endpoints", json.dumps(listen_list))
+    return conf
+
+
+def zenoh_config_from_args(args: argparse.Namespace) -> zenoh.Config:
+    """The zenoh.Config of the flags of ``add_common_args``. Raises ConfigError."""
+    try:
+        prefix(getattr(args, "rig", DEFAULT_RIG))  # validate the rig name once, at start-up
+    except ValueError as err:
+        raise ConfigError(f"--rig: {err}") from err
+    return zenoh_config(
+        mode=getattr(args, "mode", "peer"),
+        connect=getattr(args, "connect", None) or [],
+        listen=getattr(args, "listen", None) or None,
+        config_file=getattr(args, "zenoh_config", None),
+    )
