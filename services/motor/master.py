@@ -1,0 +1,545 @@
+"""The CANopen master for one Maxon EPOS4 in cyclic synchronous torque mode.
+
+``Epos4Master`` drives the EPOS4 through the ``canopen`` package:
+
+1. NMT pre-operational; the device type (0x1000) must say CiA 402;
+2. motor data by SDO: rated torque 0x6076, nominal current 0x3001:01, output
+   current limit 0x3001:02, torque constant 0x3001:05;
+3. modes of operation 0x6060 = 10 (CST), communication cycle period 0x1006,
+   producer heartbeat 0x1017;
+4. PDOs by SDO: RPDO1 = controlword 0x6040 + target torque 0x6071 (sync),
+   TPDO1 = statusword 0x6041 + modes display 0x6061 + current actual averaged
+   0x30D1:01 (sync), TPDO2 = position 0x6064 + velocity 0x606C (sync), the rest
+   not valid;
+5. NMT operational, then a cycle thread at ``rate_hz`` sends RPDO1 and SYNC;
+6. the CiA 402 state machine to operation enabled, with a fault reset first when
+   the drive is in fault.
+
+Current set-points go to target torque in per mille of the rated torque:
+``permille = 1000 * current_a * kt / rated_torque``, with ``kt`` the torque
+constant (flag, else 0x3001:05). Every set-point is clamped to ``max_current_a``
+(and to the drive's output current limit).
+
+Safety: ``close()`` sends 0 A and disables the drive (switch on disabled) unless
+told to hold; ``set_current(..., valid_for_s=T)`` makes the cycle thread itself
+fall back to 0 A when no new set-point comes within T, so a stalled caller
+cannot leave a current on.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import can
+import canopen
+from canopen.emcy import EmcyError
+from canopen.pdo import PdoMap
+from canopen.sdo import SdoAbortedError, SdoCommunicationError
+
+from common.errors import ConfigError, DeviceError, DeviceFaultError, DeviceTimeoutError
+from services.motor import objects as obj
+from services.motor.od import build_object_dictionary
+
+logger = logging.getLogger(__name__)
+
+INT16_MAX = 32767
+
+
+@dataclass(frozen=True)
+class MasterConfig:
+    """Settings of the EPOS4 master; SI units.
+
+    ``torque_constant_nm_per_a``: None reads 0x3001:05 from the drive.
+    ``counts_per_rev``: encoder increments per motor revolution (quadcounts for
+    an incremental encoder: 4 x lines). ``gear_ratio``: motor revolutions per
+    pinion revolution. ``pinion_radius_m``: pitch radius of the pinion that moves
+    the finger; position_m = counts / counts_per_rev / gear_ratio * 2 pi r.
+    ``feedback_timeout_s``: TPDO silence after which the feedback is stale.
+    """
+
+    node_id: int = 1
+    rate_hz: float = 100.0
+    max_current_a: float = 1.0
+    torque_constant_nm_per_a: float | None = None
+    counts_per_rev: int = 4096
+    gear_ratio: float = 1.0
+    pinion_radius_m: float = 0.01
+    sdo_timeout_s: float = 0.5
+    state_timeout_s: float = 2.0
+    heartbeat_ms: int = 100
+    feedback_timeout_s: float = 0.2
+
+    def __post_init__(self) -> None:
+        def check(name: str, ok: bool, accepted: str) -> None:
+            if not ok:
+                raise ConfigError(f"{name}={getattr(self, name)!r} out of range: {accepted}")
+
+        check("node_id", 1 <= self.node_id <= 127, "1..127")
+        check("rate_hz", 1.0 <= self.rate_hz <= 1000.0, "1..1000 Hz")
+        check("max_current_a", 0.0 <= self.max_current_a <= 100.0, "0..100 A")
+        check("torque_constant_nm_per_a", self.torque_constant_nm_per_a is None
+              or 0.0 < self.torque_constant_nm_per_a < 10.0, "None or (0, 10) Nm/A")
+        check("counts_per_rev", self.counts_per_rev > 0, "> 0")
+        check("gear_ratio", self.gear_ratio > 0, "> 0")
+        check("pinion_radius_m", self.pinion_radius_m > 0, "> 0 m")
+        check("sdo_timeout_s", self.sdo_timeout_s > 0, "> 0 s")
+        check("state_timeout_s", self.state_timeout_s > 0, "> 0 s")
+        check("heartbeat_ms", 0 <= self.heartbeat_ms <= 65535, "0..65535 ms")
+        check("feedback_timeout_s", self.feedback_timeout_s > 0, "> 0 s")
+
+    @property
+    def period_s(self) -> float:
+        """The SYNC period [s]."""
+        return 1.0 / self.rate_hz
+
+
+@dataclass(frozen=True)
+class DriveFeedback:
+    """What the drive last reported, in SI units.
+
+    ``stamp_ns``: CLOCK_REALTIME of the reception of TPDO1 (0: nothing yet).
+    ``fault_code``: the EMCY / 0x603F code while the drive is in fault, else None.
+    ``stale``: no TPDO within ``feedback_timeout_s``.
+    """
+
+    stamp_ns: int = 0
+    statusword: int = 0
+    state: obj.State | None = None
+    mode: int = 0
+    current_a: float = 0.0
+    position_m: float = 0.0
+    velocity_m_s: float = 0.0
+    fault_code: int | None = None
+    stale: bool = True
+
+    @property
+    def enabled(self) -> bool:
+        """Operation enabled: the drive follows the target torque."""
+        return self.state == obj.State.OPERATION_ENABLED and not self.stale
+
+    @property
+    def fault(self) -> str | None:
+        """A short fault text, or None when the drive is healthy."""
+        if self.stale:
+            return "no feedback from the drive"
+        if self.state in (obj.State.FAULT, obj.State.FAULT_REACTION_ACTIVE) or \
+                self.statusword & obj.Sw.FAULT:
+            code = self.fault_code or 0
+            return f"drive fault 0x{code:04X}"
+        return None
+
+
+class Epos4Master:
+    """The master of one EPOS4 on ``network`` (a connected ``canopen.Network``).
+
+    Call ``start()`` (raises DeviceTimeoutError when the drive does not answer,
+    DeviceFaultError when it stays in fault, DeviceError otherwise), then
+    ``set_current()`` at will; ``close()`` leaves the drive at 0 A and disabled.
+    """
+
+    def __init__(self, network: canopen.Network, config: MasterConfig | None = None):
+        self.config = config or MasterConfig()
+        self._network = network
+        self.node = canopen.RemoteNode(self.config.node_id,
+                                       build_object_dictionary(self.config.node_id))
+        self.node.sdo.RESPONSE_TIMEOUT = self.config.sdo_timeout_s
+        self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)
+        self._controlword = obj.CW_DISABLE_VOLTAGE
+        self._setpoint_a = 0.0
+        self._deadline: float | None = None  # monotonic s after which 0 A applies
+        self._sent_permille = 0
+        self._raw: dict[str, int] = {}
+        self._stamp_ns = 0
+        self._rx_monotonic = 0.0
+        self._tpdo1_count = 0
+        self._emcy_code: int | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._started = False
+        self.cycle_count = 0
+        self.last_error: str | None = None
+        # Filled from the drive in start().
+        self.rated_torque_nm = 0.0
+        self.torque_constant_nm_per_a = 0.0
+        self.nominal_current_a = 0.0
+        self.current_limit_a = self.config.max_current_a
+        self._emcy_callbacks: list[Callable[[int], None]] = []
+
+    # --- start-up ----------------------------------------------------------------------
+    def start(self) -> None:
+        """Configure the drive, start SYNC and bring it to operation enabled."""
+        self._network.add_node(self.node)
+        self.node.emcy.add_callback(self._on_emcy)
+        try:
+            self.node.nmt.state = "PRE-OPERATIONAL"
+            self._check_device()
+            self._read_motor_data()
+            self._configure()
+            self.node.nmt.state = "OPERATIONAL"
+        except SdoCommunicationError as err:
+            self._detach()
+            raise DeviceTimeoutError(
+                f"EPOS4 node {self.config.node_id} did not answer by SDO ({err}); check the "
+                "power, --node-id, --can-interface/--can-channel and the bitrate") from err
+        except SdoAbortedError as err:
+            self._detach()
+            raise DeviceError(f"EPOS4 node {self.config.node_id} refused the set-up: {err}"
+                              ) from err
+        except can.CanError as err:
+            self._detach()
+            raise DeviceError(f"CAN error during the EPOS4 set-up: {err}") from err
+        self._started = True
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._cycle, name="epos4-sync", daemon=True)
+        self._thread.start()
+        try:
+            self.enable()
+        except DeviceError:
+            self.close()
+            raise
+
+    def _check_device(self) -> None:
+        device_type = self.node.sdo[obj.DEVICE_TYPE].raw
+        if device_type & 0xFFFF != 402:
+            raise DeviceError(f"node {self.config.node_id} is not a CiA 402 drive "
+                              f"(device type 0x{device_type:08X})")
+
+    def _read_motor_data(self) -> None:
+        sdo = self.node.sdo
+        motor = sdo[obj.MOTOR_DATA]
+        self.nominal_current_a = motor[obj.MOTOR_NOMINAL_CURRENT_SUB].raw / 1000.0
+        limit_a = motor[obj.MOTOR_OUTPUT_CURRENT_LIMIT_SUB].raw / 1000.0
+        drive_kt = motor[obj.MOTOR_TORQUE_CONSTANT_SUB].raw / 1e6
+        rated_unm = sdo[obj.MOTOR_RATED_TORQUE].raw
+        kt = self.config.torque_constant_nm_per_a or drive_kt
+        if kt <= 0:
+            raise DeviceError("the drive's torque constant 0x3001:05 is 0; give "
+                              "--torque-constant-nm-per-a")
+        if drive_kt > 0 and abs(kt - drive_kt) > 0.01 * drive_kt:
+            logger.warning("torque constant %.6f Nm/A differs from the drive's 0x3001:05 "
+                           "%.6f Nm/A; the current will scale by %.3f", kt, drive_kt,
+                           drive_kt / kt)
+        rated_nm = rated_unm / 1e6
+        if rated_nm <= 0:
+            rated_nm = self.nominal_current_a * drive_kt
+        if rated_nm <= 0:
+            raise DeviceError("neither 0x6076 nor 0x3001:01 x 0x3001:05 gives a rated torque")
+        self.rated_torque_nm = rated_nm
+        self.torque_constant_nm_per_a = kt
+        self.current_limit_a = min(self.config.max_current_a, limit_a) if limit_a > 0 \
+            else self.config.max_current_a
+        if limit_a > 0 and self.config.max_current_a > limit_a:
+            logger.warning("--max-current-a %.3f A above the drive's output current limit "
+                           "%.3f A; clamping to the latter", self.config.max_current_a, limit_a)
+        logger.info("EPOS4 node %d: rated torque %.4f Nm, kt %.5f Nm/A, nominal %.3f A, "
+                    "limit %.3f A", self.config.node_id, rated_nm, kt,
+                    self.nominal_current_a, self.current_limit_a)
+
+    def _configure(self) -> None:
+        node, nid = self.node, self.config.node_id
+        node.sdo[obj.TARGET_TORQUE].raw = 0
+        node.sdo[obj.MODES_OF_OPERATION].raw = obj.Mode.CYCLIC_SYNC_TORQUE
+        node.sdo[obj.COMMUNICATION_CYCLE_PERIOD].raw = round(self.config.period_s * 1e6)
+        node.sdo[obj.PRODUCER_HEARTBEAT_TIME].raw = self.config.heartbeat_ms
+        layouts: dict[tuple[str, int], list[tuple[int, int]]] = {
+            ("rpdo", 1): [(obj.CONTROLWORD, 0), (obj.TARGET_TORQUE, 0)],
+            ("tpdo", 1): [(obj.STATUSWORD, 0), (obj.MODES_OF_OPERATION_DISPLAY, 0),
+                          (obj.CURRENT_ACTUAL_VALUES, obj.CURRENT_ACTUAL_AVERAGED_SUB)],
+            ("tpdo", 2): [(obj.POSITION_ACTUAL_VALUE, 0), (obj.VELOCITY_ACTUAL_VALUE, 0)],
+        }
+        for kind, maps, base in (("rpdo", node.rpdo, 0x200), ("tpdo", node.tpdo, 0x180)):
+            for n in range(1, obj.PDO_COUNT + 1):
+                pdo = maps[n]
+                pdo.clear()
+                pdo.cob_id = base + 0x100 * (n - 1) + nid
+                pdo.trans_type = obj.PDO_TRANS_SYNC_EVERY
+                layout = layouts.get((kind, n))
+                pdo.enabled = layout is not None
+                for index, subindex in layout or []:
+                    pdo.add_variable(index, subindex)
+                pdo.save()
+        node.tpdo[1].add_callback(self._on_tpdo1)
+        node.tpdo[2].add_callback(self._on_tpdo2)
+
+    # --- state machine -----------------------------------------------------------------
+    def enable(self) -> None:
+        """Bring the drive to operation enabled in CST at 0 A (fault reset if needed).
+
+        Raises DeviceFaultError if the fault does not clear, DeviceTimeoutError if
+        the drive does not follow within ``state_timeout_s``.
+        """
+        with self._lock:
+            self._setpoint_a = 0.0
+            self._deadline = None
+        deadline = time.monotonic() + self.config.state_timeout_s
+        if not self._wait(lambda: self._tpdo1_count > 0, deadline):
+            raise DeviceTimeoutError("no statusword TPDO from the drive; is SYNC reaching it?")
+        fault_resets = 0
+        while True:
+            fb = self.feedback
+            state = fb.state
+            if state == obj.State.OPERATION_ENABLED:
+                if fb.mode != obj.Mode.CYCLIC_SYNC_TORQUE:
+                    raise DeviceError(f"drive enabled in mode {fb.mode}, not 10 (CST)")
+                with self._lock:
+                    self._emcy_code = None
+                logger.info("EPOS4 node %d: operation enabled, CST", self.config.node_id)
+                return
+            if time.monotonic() > deadline:
+                if state in (obj.State.FAULT, obj.State.FAULT_REACTION_ACTIVE):
+                    raise DeviceFaultError(f"the drive stays in fault ({fb.fault}) after "
+                                           f"{fault_resets} fault reset(s)")
+                raise DeviceTimeoutError(
+                    f"the drive did not reach operation enabled within "
+                    f"{self.config.state_timeout_s} s (state {state.name if state else '?'}, "
+                    f"statusword 0x{fb.statusword:04X})")
+            if state == obj.State.FAULT:
+                logger.info("EPOS4 node %d in fault %s: fault reset", self.config.node_id,
+                            fb.fault)
+                fault_resets += 1
+                # Rising edge of bit 7: one cycle at 0, then the reset.
+                self._command(obj.CW_DISABLE_VOLTAGE)
+                self._command(obj.CW_FAULT_RESET)
+            elif state == obj.State.FAULT_REACTION_ACTIVE:
+                self._wait_cycles(1)
+            elif state == obj.State.QUICK_STOP_ACTIVE:
+                self._command(obj.CW_DISABLE_VOLTAGE)
+            elif state == obj.State.READY_TO_SWITCH_ON:
+                self._command(obj.CW_SWITCH_ON)
+            elif state == obj.State.SWITCHED_ON:
+                self._command(obj.CW_ENABLE_OPERATION)
+            else:  # not ready, switch on disabled, unknown
+                self._command(obj.CW_SHUTDOWN)
+
+    def _command(self, controlword: int) -> None:
+        """Send ``controlword`` and wait until a statusword sampled after it arrived."""
+        with self._lock:
+            self._controlword = controlword
+        self._wait_cycles(2)
+
+    def _wait_cycles(self, n: int) -> None:
+        with self._lock:
+            target = self._tpdo1_count + n
+        self._wait(lambda: self._tpdo1_count >= target,
+                   time.monotonic() + n * self.config.period_s + self.config.feedback_timeout_s)
+
+    def _wait(self, predicate: Callable[[], bool], deadline: float) -> bool:
+        with self._changed:
+            while not predicate():
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self._changed.wait(remaining)
+            return True
+
+    def wait_for(self, predicate: Callable[[DriveFeedback], bool], timeout_s: float) -> bool:
+        """Wait until ``predicate(feedback)`` holds; False on timeout."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if predicate(self.feedback):
+                return True
+            with self._lock:
+                count = self._tpdo1_count
+            if not self._wait(lambda n=count: self._tpdo1_count > n, deadline):  # type: ignore[misc]
+                return predicate(self.feedback)
+
+    def quick_stop(self) -> None:
+        """Quick stop: 0 A and controlword quick stop; does not wait."""
+        with self._lock:
+            self._setpoint_a = 0.0
+            self._deadline = None
+            self._controlword = obj.CW_QUICK_STOP
+        logger.warning("EPOS4 node %d: quick stop", self.config.node_id)
+
+    def disable(self, timeout_s: float | None = None) -> None:
+        """0 A and disable voltage (switch on disabled); waits for the drive.
+
+        Raises DeviceTimeoutError if the drive does not confirm.
+        """
+        with self._lock:
+            self._setpoint_a = 0.0
+            self._deadline = None
+            self._controlword = obj.CW_DISABLE_VOLTAGE
+        timeout_s = self.config.state_timeout_s if timeout_s is None else timeout_s
+        ok = self.wait_for(lambda fb: fb.state in (obj.State.SWITCH_ON_DISABLED,
+                                                   obj.State.FAULT) and not fb.stale, timeout_s)
+        if not ok:
+            raise DeviceTimeoutError("the drive did not confirm switch on disabled")
+        logger.info("EPOS4 node %d: 0 A, switch on disabled", self.config.node_id)
+
+    def fault_reset(self) -> None:
+        """Clear a fault (or quick stop) and re-enable at 0 A; raises like ``enable``."""
+        self.enable()
+
+    # --- set-points --------------------------------------------------------------------
+    def set_current(self, current_a: float, valid_for_s: float | None = None) -> None:
+        """Set the motor current [A], clamped to the current limit.
+
+        ``valid_for_s``: after this long without a new set-point the cycle sends
+        0 A (None: keep this set-point until the next). NaN counts as 0 A.
+        """
+        if not math.isfinite(current_a):
+            current_a = 0.0
+        limit = self.current_limit_a
+        with self._lock:
+            self._setpoint_a = max(-limit, min(limit, current_a))
+            self._deadline = None if valid_for_s is None else time.monotonic() + valid_for_s
+
+    def permille_for(self, current_a: float) -> int:
+        """Target torque 0x6071 [per mille of the rated torque] for ``current_a``."""
+        permille = round(1000.0 * current_a * self.torque_constant_nm_per_a
+                         / self.rated_torque_nm)
+        return max(-INT16_MAX, min(INT16_MAX, permille))
+
+    @property
+    def commanded_current_a(self) -> float:
+        """The current the cycle sends now [A] (after clamp and validity)."""
+        with self._lock:
+            return self._effective_setpoint(time.monotonic())
+
+    def _effective_setpoint(self, now: float) -> float:
+        if self._deadline is not None and now > self._deadline:
+            return 0.0
+        return self._setpoint_a
+
+    # --- cycle -------------------------------------------------------------------------
+    def _cycle(self) -> None:
+        period = self.config.period_s
+        rpdo = self.node.rpdo[1]
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            with self._lock:
+                controlword = self._controlword
+                current_a = self._effective_setpoint(now)
+                if controlword != obj.CW_ENABLE_OPERATION:
+                    current_a = 0.0
+            permille = self.permille_for(current_a)
+            try:
+                rpdo[obj.CONTROLWORD].raw = controlword
+                rpdo[obj.TARGET_TORQUE].raw = permille
+                rpdo.transmit()
+                self._network.sync.transmit()
+                self._sent_permille = permille
+                self.cycle_count += 1
+            except (can.CanError, RuntimeError) as err:
+                self.last_error = f"CAN send failed: {err}"
+                logger.warning("EPOS4 cycle: %s", self.last_error)
+            with self._changed:
+                self._changed.notify_all()  # let waiters re-check staleness
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < -period:  # overrun: do not try to catch up in a burst
+                next_t = time.monotonic()
+                delay = 0.0
+            self._stop.wait(max(0.0, delay))
+
+    @property
+    def sent_permille(self) -> int:
+        """The target torque of the last RPDO sent [per mille]."""
+        return self._sent_permille
+
+    # --- feedback ----------------------------------------------------------------------
+    def _on_tpdo1(self, pdo: PdoMap) -> None:
+        values = {
+            "statusword": int(pdo[obj.STATUSWORD].raw),
+            "mode": int(pdo[obj.MODES_OF_OPERATION_DISPLAY].raw),
+            "current_ma": int(pdo[f"0x{obj.CURRENT_ACTUAL_VALUES:04X}"].raw),
+        }
+        with self._changed:
+            self._raw.update(values)
+            self._stamp_ns = time.time_ns()
+            self._rx_monotonic = time.monotonic()
+            self._tpdo1_count += 1
+            self._changed.notify_all()
+
+    def _on_tpdo2(self, pdo: PdoMap) -> None:
+        values = {
+            "position": int(pdo[obj.POSITION_ACTUAL_VALUE].raw),
+            "velocity": int(pdo[obj.VELOCITY_ACTUAL_VALUE].raw),
+        }
+        with self._lock:
+            self._raw.update(values)
+
+    def _on_emcy(self, error: EmcyError) -> None:
+        logger.warning("EPOS4 node %d EMCY 0x%04X (register 0x%02X)", self.config.node_id,
+                       error.code, error.register)
+        with self._changed:
+            self._emcy_code = error.code if error.code else None
+            self._changed.notify_all()
+        for callback in list(self._emcy_callbacks):
+            callback(error.code)
+
+    def add_emcy_callback(self, callback: Callable[[int], None]) -> None:
+        """Call ``callback(code)`` on every EMCY (from the CAN thread)."""
+        self._emcy_callbacks.append(callback)
+
+    @property
+    def feedback(self) -> DriveFeedback:
+        """The latest drive state in SI units (thread-safe snapshot)."""
+        c = self.config
+        with self._lock:
+            raw = dict(self._raw)
+            stamp_ns = self._stamp_ns
+            age = time.monotonic() - self._rx_monotonic
+            emcy = self._emcy_code
+        if not raw:
+            return DriveFeedback()
+        statusword = raw["statusword"]
+        state = obj.state_of_statusword(statusword)
+        metres_per_count = 2 * math.pi * c.pinion_radius_m / (c.counts_per_rev * c.gear_ratio)
+        metres_per_s_per_rpm = 2 * math.pi * c.pinion_radius_m / (60.0 * c.gear_ratio)
+        faulted = bool(statusword & obj.Sw.FAULT)
+        return DriveFeedback(
+            stamp_ns=stamp_ns,
+            statusword=statusword,
+            state=state,
+            mode=raw["mode"],
+            current_a=raw["current_ma"] / 1000.0,
+            position_m=raw.get("position", 0) * metres_per_count,
+            velocity_m_s=raw.get("velocity", 0) * metres_per_s_per_rpm,
+            fault_code=(emcy if emcy is not None else 0) if faulted else None,
+            stale=age > c.feedback_timeout_s,
+        )
+
+    def read_error_code(self) -> int:
+        """The drive's error code 0x603F, by SDO."""
+        return int(self.node.sdo[obj.ERROR_CODE].raw)
+
+    # --- shutdown ----------------------------------------------------------------------
+    def close(self, hold: bool = False) -> None:
+        """Stop the master. Unless ``hold``, first 0 A and switch on disabled.
+
+        With ``hold`` the last set-point stays on the drive (no more SYNC/RPDO).
+        Never raises; a failure to disable is logged at ERROR.
+        """
+        if self._started and not hold:
+            try:
+                self.disable()
+            except DeviceError as err:
+                logger.error("EPOS4 node %d: could not confirm the disable: %s",
+                             self.config.node_id, err)
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if self._started and not hold:
+            try:  # belt and braces: the controlword once more by SDO
+                self.node.sdo[obj.CONTROLWORD].raw = obj.CW_DISABLE_VOLTAGE
+            except (SdoCommunicationError, SdoAbortedError, can.CanError) as err:
+                logger.error("EPOS4 node %d: SDO disable failed: %s", self.config.node_id, err)
+        self._started = False
+        self._detach()
+
+    def _detach(self) -> None:
+        if self.config.node_id in self._network.nodes:
+            for pdo in list(self.node.tpdo.values()) + list(self.node.rpdo.values()):
+                if pdo.on_message in self._network.subscribers.get(pdo.cob_id, []):
+                    self._network.unsubscribe(pdo.cob_id, pdo.on_message)
+            del self._network[self.config.node_id]

@@ -1,0 +1,415 @@
+"""CANopen objects of a Maxon EPOS4 and the CiA 402 constants, as data.
+
+Nothing here talks to a bus: ``od.py`` turns ``OBJECTS`` into a
+``canopen.ObjectDictionary`` for the master and for the simulated drive, and
+``master.py`` / ``simulated.py`` use the constants below.
+
+Object numbers and types follow the EPOS4 Firmware Specification (maxon document
+rel8234) and CiA 402. Where a source was not at hand the assumption is marked
+``ASSUMPTION`` and repeated in README.md:
+
+- 0x3001 Motor data: 01 nominal current [mA] UNSIGNED32, 02 output current limit
+  [mA] UNSIGNED32, 03 number of pole pairs UNSIGNED8, 04 thermal time constant
+  winding [0.1 s] UNSIGNED16, 05 torque constant [uNm/A] UNSIGNED32.
+- 0x30D1 Current actual values: 01 averaged [mA] INTEGER32, 02 actual [mA]
+  INTEGER32 (0x30D1:01 seen mapped as 0x30D10120 in EPOS4 PDO set-ups).
+- 0x30D2:01 Torque actual value averaged [per mille of 0x6076] INTEGER16.
+- ASSUMPTION: 0x6076 Motor rated torque in uNm on the EPOS4 (CiA 402 says mNm;
+  the EPOS4 computes it as nominal current x torque constant, both in the units
+  above, hence uNm). The master reads it and only ever uses ratios of it.
+- ASSUMPTION: 0x606C Velocity actual value in rpm of the motor shaft (EPOS4
+  default of 0x60A9 SI unit velocity), 0x6064 Position actual value in
+  increments (quadcounts for an incremental encoder).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+# --- data type names (mapped to canopen.objectdictionary codes in od.py) ---------------
+BOOL = "BOOLEAN"
+I8 = "INTEGER8"
+I16 = "INTEGER16"
+I32 = "INTEGER32"
+U8 = "UNSIGNED8"
+U16 = "UNSIGNED16"
+U32 = "UNSIGNED32"
+STR = "VISIBLE_STRING"
+
+VENDOR_ID_MAXON = 0x000000FB
+# CiA 402 device type: bits 0..15 profile 402, bits 16..23 "servo drive" (2).
+DEVICE_TYPE_SERVO_402 = 0x00020192
+
+# A node-relative default: the final value is base + node id (COB-IDs).
+NODE_ID_RELATIVE = "node"
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One object (or one sub-object of a record) of the drive.
+
+    ``record`` names the record when the entry is a sub-object; ``default`` is
+    the value at power-up (``None``: no stored value, e.g. live process data);
+    ``node_relative`` adds the node id to ``default`` (COB-IDs).
+    """
+
+    index: int
+    subindex: int
+    name: str
+    data_type: str
+    access: str
+    default: int | str | None = None
+    pdo: bool = False
+    record: str | None = None
+    node_relative: bool = False
+
+
+# --- named indices -----------------------------------------------------------------------
+DEVICE_TYPE = 0x1000
+ERROR_REGISTER = 0x1001
+COB_ID_SYNC = 0x1005
+COMMUNICATION_CYCLE_PERIOD = 0x1006
+DEVICE_NAME = 0x1008
+COB_ID_EMCY = 0x1014
+CONSUMER_HEARTBEAT_TIME = 0x1016
+PRODUCER_HEARTBEAT_TIME = 0x1017
+IDENTITY = 0x1018
+RPDO_COMM = 0x1400  # + n - 1, n = 1..4
+RPDO_MAP = 0x1600
+TPDO_COMM = 0x1800
+TPDO_MAP = 0x1A00
+MOTOR_DATA = 0x3001
+MOTOR_NOMINAL_CURRENT_SUB = 0x01  # mA
+MOTOR_OUTPUT_CURRENT_LIMIT_SUB = 0x02  # mA
+MOTOR_POLE_PAIRS_SUB = 0x03
+MOTOR_THERMAL_TIME_CONSTANT_SUB = 0x04  # 0.1 s
+MOTOR_TORQUE_CONSTANT_SUB = 0x05  # uNm/A
+CURRENT_ACTUAL_VALUES = 0x30D1
+CURRENT_ACTUAL_AVERAGED_SUB = 0x01  # mA
+CURRENT_ACTUAL_SUB = 0x02  # mA
+TORQUE_ACTUAL_VALUES = 0x30D2
+TORQUE_ACTUAL_AVERAGED_SUB = 0x01  # per mille
+ERROR_CODE = 0x603F
+CONTROLWORD = 0x6040
+STATUSWORD = 0x6041
+QUICK_STOP_OPTION_CODE = 0x605A
+MODES_OF_OPERATION = 0x6060
+MODES_OF_OPERATION_DISPLAY = 0x6061
+POSITION_ACTUAL_VALUE = 0x6064  # inc
+VELOCITY_ACTUAL_VALUE = 0x606C  # rpm (motor shaft)
+TARGET_TORQUE = 0x6071  # per mille of 0x6076
+MAX_TORQUE = 0x6072  # per mille of 0x6076
+MOTOR_RATED_TORQUE = 0x6076  # uNm (EPOS4, see module docstring)
+TORQUE_ACTUAL_VALUE = 0x6077  # per mille of 0x6076
+SUPPORTED_DRIVE_MODES = 0x6502
+
+PDO_COUNT = 4
+PDO_DISABLED = 1 << 31  # COB-ID bit 31: PDO not valid
+PDO_RTR_NOT_ALLOWED = 1 << 30
+PDO_TRANS_SYNC_ACYCLIC = 0
+PDO_TRANS_SYNC_EVERY = 1  # 1..240: every n-th SYNC
+PDO_TRANS_SYNC_MAX = 240
+PDO_TRANS_EVENT_VENDOR = 254
+PDO_TRANS_EVENT = 255
+
+# Simulated motor defaults: a maxon EC 45 flat-like motor (about 3.2 A nominal,
+# 36.9 mNm/A); the real values come from the drive's 0x3001.
+DEFAULT_NOMINAL_CURRENT_MA = 3210
+DEFAULT_OUTPUT_CURRENT_LIMIT_MA = 6420
+DEFAULT_TORQUE_CONSTANT_UNM_PER_A = 36900
+DEFAULT_MAX_TORQUE_PERMILLE = 2000
+
+
+class Mode(IntEnum):
+    """Modes of operation (0x6060 / 0x6061) the EPOS4 supports."""
+
+    NO_MODE = 0
+    PROFILE_POSITION = 1
+    PROFILE_VELOCITY = 3
+    HOMING = 6
+    CYCLIC_SYNC_POSITION = 8
+    CYCLIC_SYNC_VELOCITY = 9
+    CYCLIC_SYNC_TORQUE = 10
+
+
+# 0x6502 bits (CiA 402): PP 0, PV 2, HM 5, CSP 7, CSV 8, CST 9.
+SUPPORTED_MODES_BITS = (1 << 0) | (1 << 2) | (1 << 5) | (1 << 7) | (1 << 8) | (1 << 9)
+
+
+# --- controlword (0x6040) ----------------------------------------------------------------
+class Cw(IntEnum):
+    """Controlword bits (CiA 402)."""
+
+    SWITCH_ON = 1 << 0
+    ENABLE_VOLTAGE = 1 << 1
+    QUICK_STOP = 1 << 2  # active low: 0 requests a quick stop
+    ENABLE_OPERATION = 1 << 3
+    FAULT_RESET = 1 << 7  # rising edge
+    HALT = 1 << 8
+
+
+# Device control commands (the value the master writes).
+CW_DISABLE_VOLTAGE = 0x0000
+CW_QUICK_STOP = 0x0002
+CW_SHUTDOWN = 0x0006
+CW_SWITCH_ON = 0x0007
+CW_ENABLE_OPERATION = 0x000F
+CW_FAULT_RESET = 0x0080
+
+
+class Command(IntEnum):
+    """Device control command decoded from a controlword (CiA 402 table)."""
+
+    NONE = 0
+    SHUTDOWN = 1
+    SWITCH_ON = 2
+    ENABLE_OPERATION = 3  # switch on + enable operation
+    DISABLE_VOLTAGE = 4
+    QUICK_STOP = 5
+    DISABLE_OPERATION = 6  # same bits as SWITCH_ON when coming from operation enabled
+
+
+# (mask, value, command), checked in this order; fault reset (bit 7) is an edge, apart.
+CONTROLWORD_COMMANDS: tuple[tuple[int, int, Command], ...] = (
+    (0x0082, 0x0000, Command.DISABLE_VOLTAGE),
+    (0x0086, 0x0002, Command.QUICK_STOP),
+    (0x0087, 0x0006, Command.SHUTDOWN),
+    (0x008F, 0x0007, Command.SWITCH_ON),
+    (0x008F, 0x000F, Command.ENABLE_OPERATION),
+)
+
+
+# --- statusword (0x6041) -----------------------------------------------------------------
+class Sw(IntEnum):
+    """Statusword bits (CiA 402, EPOS4)."""
+
+    READY_TO_SWITCH_ON = 1 << 0
+    SWITCHED_ON = 1 << 1
+    OPERATION_ENABLED = 1 << 2
+    FAULT = 1 << 3
+    VOLTAGE_ENABLED = 1 << 4
+    QUICK_STOP = 1 << 5  # active low: 0 while a quick stop is active
+    SWITCH_ON_DISABLED = 1 << 6
+    WARNING = 1 << 7
+    REMOTE = 1 << 9
+    TARGET_REACHED = 1 << 10
+    INTERNAL_LIMIT_ACTIVE = 1 << 11
+    DRIVE_FOLLOWS_COMMAND = 1 << 12  # CST/CSV/CSP: target value is followed
+
+
+class State(IntEnum):
+    """CiA 402 power state machine states."""
+
+    NOT_READY_TO_SWITCH_ON = 0
+    SWITCH_ON_DISABLED = 1
+    READY_TO_SWITCH_ON = 2
+    SWITCHED_ON = 3
+    OPERATION_ENABLED = 4
+    QUICK_STOP_ACTIVE = 5
+    FAULT_REACTION_ACTIVE = 6
+    FAULT = 7
+
+
+# (mask, value) of the statusword for each state (CiA 402 table), and the
+# statusword bits the simulated drive sets in that state (voltage enabled when
+# the power stage may be on).
+STATE_MASKS: dict[State, tuple[int, int]] = {
+    State.NOT_READY_TO_SWITCH_ON: (0x004F, 0x0000),
+    State.SWITCH_ON_DISABLED: (0x004F, 0x0040),
+    State.READY_TO_SWITCH_ON: (0x006F, 0x0021),
+    State.SWITCHED_ON: (0x006F, 0x0023),
+    State.OPERATION_ENABLED: (0x006F, 0x0027),
+    State.QUICK_STOP_ACTIVE: (0x006F, 0x0007),
+    State.FAULT_REACTION_ACTIVE: (0x004F, 0x000F),
+    State.FAULT: (0x004F, 0x0008),
+}
+STATE_BITS: dict[State, int] = {
+    State.NOT_READY_TO_SWITCH_ON: 0x0000,
+    State.SWITCH_ON_DISABLED: 0x0040,
+    State.READY_TO_SWITCH_ON: 0x0021 | 0x0010,
+    State.SWITCHED_ON: 0x0023 | 0x0010,
+    State.OPERATION_ENABLED: 0x0027 | 0x0010,
+    State.QUICK_STOP_ACTIVE: 0x0007 | 0x0010,
+    State.FAULT_REACTION_ACTIVE: 0x000F | 0x0010,
+    State.FAULT: 0x0008,
+}
+
+
+def state_of_statusword(statusword: int) -> State | None:
+    """The CiA 402 state a statusword reports, or None if it matches none."""
+    for state, (mask, value) in STATE_MASKS.items():
+        if statusword & mask == value:
+            return state
+    return None
+
+
+# States in which the power stage may drive current.
+POWERED_STATES = frozenset({State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE,
+                            State.FAULT_REACTION_ACTIVE})
+
+# 0x605A quick stop option code (CiA 402): 0 disable drive function; 1/2/3/4 stop
+# (slow-down ramp / quick-stop ramp / current limit / voltage limit) then
+# switch on disabled; 5/6/7/8 the same but stay in quick stop active.
+QUICK_STOP_TO_SWITCH_ON_DISABLED = frozenset({0, 1, 2, 3, 4})
+# ASSUMPTION: the EPOS4 default is 2 (quick-stop ramp, then switch on disabled).
+DEFAULT_QUICK_STOP_OPTION_CODE = 2
+
+# --- EMCY / error codes (CiA 301 / 402, EPOS4) -------------------------------------------
+EMCY_NO_ERROR = 0x0000
+EMCY_GENERIC = 0x1000
+EMCY_OVERCURRENT = 0x2310
+EMCY_OVERVOLTAGE = 0x3210
+EMCY_UNDERVOLTAGE = 0x3220
+EMCY_OVERTEMPERATURE = 0x4210
+EMCY_CAN_HEARTBEAT = 0x8130  # life guard / heartbeat error
+EMCY_PDO_LENGTH = 0x8210
+
+# Error register (0x1001) bits.
+ERR_REG_GENERIC = 1 << 0
+ERR_REG_CURRENT = 1 << 1
+ERR_REG_VOLTAGE = 1 << 2
+ERR_REG_TEMPERATURE = 1 << 3
+ERR_REG_COMMUNICATION = 1 << 4
+
+
+def error_register_for(code: int) -> int:
+    """The error register bits (0x1001) that go with an EMCY error code."""
+    if code == EMCY_NO_ERROR:
+        return 0
+    family = code & 0xF000
+    bits = ERR_REG_GENERIC
+    if family == 0x2000:
+        bits |= ERR_REG_CURRENT
+    elif family == 0x3000:
+        bits |= ERR_REG_VOLTAGE
+    elif family == 0x4000:
+        bits |= ERR_REG_TEMPERATURE
+    elif family == 0x8000:
+        bits |= ERR_REG_COMMUNICATION
+    return bits
+
+
+# --- the object table --------------------------------------------------------------------
+def _pdo_comm(base: int, n: int, rx: bool) -> list[Entry]:
+    index = base + n - 1
+    kind = "RPDO" if rx else "TPDO"
+    record = f"{kind}{n} communication parameter"
+    cob_base = (0x200 if rx else 0x180) + 0x100 * (n - 1)
+    # Defaults: RPDO1 and TPDO1 valid, event driven; the others not valid. The
+    # master rewrites all of it by SDO at start-up.
+    cob_default = cob_base if n == 1 else cob_base | PDO_DISABLED
+    entries = [
+        Entry(index, 0, "Highest sub-index supported", U8, "const", 5 if not rx else 2,
+              record=record),
+        Entry(index, 1, "COB-ID", U32, "rw", cob_default, record=record, node_relative=True),
+        Entry(index, 2, "Transmission type", U8, "rw", PDO_TRANS_EVENT, record=record),
+    ]
+    if not rx:
+        entries += [
+            Entry(index, 3, "Inhibit time", U16, "rw", 0, record=record),
+            Entry(index, 5, "Event timer", U16, "rw", 0, record=record),
+        ]
+    return entries
+
+
+def _pdo_map(base: int, n: int, rx: bool, defaults: tuple[int, ...]) -> list[Entry]:
+    index = base + n - 1
+    record = f"{'RPDO' if rx else 'TPDO'}{n} mapping parameter"
+    entries = [Entry(index, 0, "Number of mapped objects", U8, "rw", len(defaults),
+                     record=record)]
+    for sub in range(1, 9):
+        value = defaults[sub - 1] if sub <= len(defaults) else 0
+        entries.append(Entry(index, sub, f"Mapped object {sub}", U32, "rw", value,
+                             record=record))
+    return entries
+
+
+def mapping_value(index: int, subindex: int, bits: int) -> int:
+    """The 32-bit PDO mapping entry for an object: index, subindex, length in bits."""
+    return (index << 16) | (subindex << 8) | bits
+
+
+def _table() -> tuple[Entry, ...]:
+    e: list[Entry] = [
+        Entry(DEVICE_TYPE, 0, "Device type", U32, "ro", DEVICE_TYPE_SERVO_402),
+        Entry(ERROR_REGISTER, 0, "Error register", U8, "ro", 0, pdo=True),
+        Entry(COB_ID_SYNC, 0, "COB-ID SYNC", U32, "rw", 0x80),
+        Entry(COMMUNICATION_CYCLE_PERIOD, 0, "Communication cycle period", U32, "rw", 0),
+        Entry(DEVICE_NAME, 0, "Manufacturer device name", STR, "const", "EPOS4"),
+        Entry(COB_ID_EMCY, 0, "COB-ID EMCY", U32, "rw", 0x80, node_relative=True),
+        Entry(CONSUMER_HEARTBEAT_TIME, 0, "Highest sub-index supported", U8, "const", 1,
+              record="Consumer heartbeat time"),
+        # bits 16..23 producer node id, bits 0..15 time in ms; 0 = not used.
+        Entry(CONSUMER_HEARTBEAT_TIME, 1, "Consumer heartbeat time 1", U32, "rw", 0,
+              record="Consumer heartbeat time"),
+        Entry(PRODUCER_HEARTBEAT_TIME, 0, "Producer heartbeat time", U16, "rw", 0),
+        Entry(IDENTITY, 0, "Highest sub-index supported", U8, "const", 4, record="Identity"),
+        Entry(IDENTITY, 1, "Vendor-ID", U32, "ro", VENDOR_ID_MAXON, record="Identity"),
+        Entry(IDENTITY, 2, "Product code", U32, "ro", 0x69500000, record="Identity"),
+        Entry(IDENTITY, 3, "Revision number", U32, "ro", 0, record="Identity"),
+        Entry(IDENTITY, 4, "Serial number", U32, "ro", 0, record="Identity"),
+    ]
+    for n in range(1, PDO_COUNT + 1):
+        e += _pdo_comm(RPDO_COMM, n, rx=True)
+    e += _pdo_map(RPDO_MAP, 1, True, (mapping_value(CONTROLWORD, 0, 16),))
+    for n in range(2, PDO_COUNT + 1):
+        e += _pdo_map(RPDO_MAP, n, True, ())
+    for n in range(1, PDO_COUNT + 1):
+        e += _pdo_comm(TPDO_COMM, n, rx=False)
+    e += _pdo_map(TPDO_MAP, 1, False, (mapping_value(STATUSWORD, 0, 16),))
+    for n in range(2, PDO_COUNT + 1):
+        e += _pdo_map(TPDO_MAP, n, False, ())
+    md = "Motor data"
+    e += [
+        Entry(MOTOR_DATA, 0, "Highest sub-index supported", U8, "const", 5, record=md),
+        Entry(MOTOR_DATA, MOTOR_NOMINAL_CURRENT_SUB, "Nominal current", U32, "rw",
+              DEFAULT_NOMINAL_CURRENT_MA, record=md),
+        Entry(MOTOR_DATA, MOTOR_OUTPUT_CURRENT_LIMIT_SUB, "Output current limit", U32, "rw",
+              DEFAULT_OUTPUT_CURRENT_LIMIT_MA, record=md),
+        Entry(MOTOR_DATA, MOTOR_POLE_PAIRS_SUB, "Number of pole pairs", U8, "rw", 8,
+              record=md),
+        Entry(MOTOR_DATA, MOTOR_THERMAL_TIME_CONSTANT_SUB, "Thermal time constant winding",
+              U16, "rw", 400, record=md),
+        Entry(MOTOR_DATA, MOTOR_TORQUE_CONSTANT_SUB, "Torque constant", U32, "rw",
+              DEFAULT_TORQUE_CONSTANT_UNM_PER_A, record=md),
+    ]
+    ca = "Current actual values"
+    e += [
+        Entry(CURRENT_ACTUAL_VALUES, 0, "Highest sub-index supported", U8, "const", 2,
+              record=ca),
+        Entry(CURRENT_ACTUAL_VALUES, CURRENT_ACTUAL_AVERAGED_SUB,
+              "Current actual value averaged", I32, "ro", None, pdo=True, record=ca),
+        Entry(CURRENT_ACTUAL_VALUES, CURRENT_ACTUAL_SUB, "Current actual value", I32, "ro",
+              None, pdo=True, record=ca),
+    ]
+    ta = "Torque actual values"
+    e += [
+        Entry(TORQUE_ACTUAL_VALUES, 0, "Highest sub-index supported", U8, "const", 1,
+              record=ta),
+        Entry(TORQUE_ACTUAL_VALUES, TORQUE_ACTUAL_AVERAGED_SUB,
+              "Torque actual value averaged", I16, "ro", None, pdo=True, record=ta),
+    ]
+    e += [
+        Entry(ERROR_CODE, 0, "Error code", U16, "ro", 0, pdo=True),
+        Entry(CONTROLWORD, 0, "Controlword", U16, "rw", 0, pdo=True),
+        Entry(STATUSWORD, 0, "Statusword", U16, "ro", None, pdo=True),
+        Entry(QUICK_STOP_OPTION_CODE, 0, "Quick stop option code", I16, "rw",
+              DEFAULT_QUICK_STOP_OPTION_CODE),
+        Entry(MODES_OF_OPERATION, 0, "Modes of operation", I8, "rw", 0, pdo=True),
+        Entry(MODES_OF_OPERATION_DISPLAY, 0, "Modes of operation display", I8, "ro", None,
+              pdo=True),
+        Entry(POSITION_ACTUAL_VALUE, 0, "Position actual value", I32, "ro", None, pdo=True),
+        Entry(VELOCITY_ACTUAL_VALUE, 0, "Velocity actual value", I32, "ro", None, pdo=True),
+        Entry(TARGET_TORQUE, 0, "Target torque", I16, "rw", 0, pdo=True),
+        Entry(MAX_TORQUE, 0, "Max torque", U16, "rw", DEFAULT_MAX_TORQUE_PERMILLE, pdo=True),
+        Entry(MOTOR_RATED_TORQUE, 0, "Motor rated torque", U32, "rw",
+              DEFAULT_NOMINAL_CURRENT_MA * DEFAULT_TORQUE_CONSTANT_UNM_PER_A // 1000),
+        Entry(TORQUE_ACTUAL_VALUE, 0, "Torque actual value", I16, "ro", None, pdo=True),
+        Entry(SUPPORTED_DRIVE_MODES, 0, "Supported drive modes", U32, "ro",
+              SUPPORTED_MODES_BITS),
+    ]
+    return tuple(e)
+
+
+OBJECTS: tuple[Entry, ...] = _table()
