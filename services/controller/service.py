@@ -1,0 +1,157 @@
+"""The controller service: slip estimates in, grip and current commands out.
+
+Keys in: ``estimator/slip`` (SlipEstimate), ``force/wrench`` (Wrench).
+Keys out: ``controller/grip`` (GripCommand), ``motor/current_cmd`` (CurrentCommand),
+one of each per slip estimate; the start-up grip every ``startup_period_s`` until
+the first estimate arrives.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+from dataclasses import dataclass, field
+
+from common import keys
+from common.control import LAWS, ControlSettings
+from common.messages import CurrentCommand, GripCommand, SlipEstimate, Wrench
+from common.runtime import Runtime
+from services.controller.core import Decision, GripController, Transmission
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """Everything the controller service needs; validated by the parts it builds."""
+
+    control: ControlSettings = field(default_factory=ControlSettings)
+    transmission: Transmission = field(default_factory=Transmission)
+    initial_grip_force_n: float = 1.0
+    max_current_a: float = 1.0
+    stale_after_ms: float = 100.0
+    startup_period_s: float = 0.05
+
+
+class ControllerService:
+    """Steps the grip law on each slip estimate; holds on invalid or stale ones."""
+
+    name = "controller"
+
+    def __init__(self, settings: ControllerSettings) -> None:
+        self.settings = settings
+        self.core = GripController(
+            settings.control,
+            settings.transmission,
+            initial_grip_force_n=settings.initial_grip_force_n,
+            max_current_a=settings.max_current_a,
+            stale_after_ns=int(settings.stale_after_ms * 1e6),
+        )
+        self.rt: Runtime | None = None
+        self.last_wrench: Wrench | None = None
+        self.estimates_seen = 0
+
+    def attach(self, rt: Runtime) -> None:
+        self.rt = rt
+        rt.subscribe(keys.SLIP, SlipEstimate, self.on_slip)
+        rt.subscribe(keys.WRENCH, Wrench, self.on_wrench)
+        rt.every(self.settings.startup_period_s, self.on_startup_tick)
+
+    def close(self) -> None:
+        """Nothing to make safe here: the motor service owns the drive."""
+
+    def on_wrench(self, msg: Wrench) -> None:
+        self.last_wrench = msg
+
+    def on_startup_tick(self) -> None:
+        """Command the start-up grip until the estimator speaks."""
+        if self.estimates_seen == 0 and self.rt is not None:
+            now = self.rt.now_ns()
+            self._publish(Decision(self.core.grip_force_n, self.core.current_a(), False, "startup", None),
+                          math.nan, now)
+
+    def on_slip(self, msg: SlipEstimate) -> None:
+        assert self.rt is not None
+        self.estimates_seen += 1
+        decision = self.core.on_estimate(
+            msg.phi, msg.valid, msg.stamp_ns, msg.tangential_force_n, self.rt.now_ns()
+        )
+        if decision.hold_reason:
+            log.debug("holding %.3f N: %s", decision.grip_force_n, decision.hold_reason)
+        self._publish(decision, msg.phi, msg.stamp_ns)
+
+    def _publish(self, decision: Decision, phi: float, cause_stamp_ns: int) -> None:
+        assert self.rt is not None
+        s = self.settings.control
+        # A command is "measured" when its cause was: stamp = the cause's stamp.
+        self.rt.publish(
+            keys.GRIP,
+            GripCommand(
+                stamp_ns=cause_stamp_ns,
+                grip_force_n=decision.grip_force_n,
+                phi_target=s.phi_target,
+                phi=phi,
+                law=s.law,
+                mu_hat=decision.mu_hat,
+            ),
+        )
+        self.rt.publish(
+            keys.CURRENT_CMD,
+            CurrentCommand(
+                stamp_ns=cause_stamp_ns,
+                current_a=decision.current_a,
+                grip_force_n=decision.grip_force_n,
+                cause_stamp_ns=cause_stamp_ns,
+            ),
+        )
+
+
+def add_controller_args(parser: argparse.ArgumentParser) -> None:
+    """The controller's own flags (defaults: the paper's experiment)."""
+    d, t = ControlSettings(), Transmission()
+    g = parser.add_argument_group("control law")
+    g.add_argument("--law", choices=LAWS, default=d.law, help="grip law (%(default)s)")
+    g.add_argument("--phi-target", type=float, default=d.phi_target, help="Phi_d (%(default)s)")
+    g.add_argument("--gain", type=float, default=None,
+                   help="k_d: N per unit phi for 'paper' (0.3), 1/unit phi for 'normalized' (2.5)")
+    g.add_argument("--min-grip-force-n", type=float, default=d.min_grip_force_n)
+    g.add_argument("--max-grip-force-n", type=float, default=d.max_grip_force_n)
+    g.add_argument("--max-rate-n-per-s", type=float, default=d.max_rate_n_per_s)
+    g.add_argument("--initial-grip-force-n", type=float, default=1.0,
+                   help="start-up grip before the first valid estimate (%(default)s N)")
+    g.add_argument("--stale-after-ms", type=float, default=100.0,
+                   help="an estimate older than this holds the grip (%(default)s ms, 3 frames at 30 fps)")
+    m = parser.add_argument_group("transmission (grip force -> motor current)")
+    m.add_argument("--torque-constant-nm-per-a", type=float, default=t.torque_constant_nm_per_a)
+    m.add_argument("--gear-ratio", type=float, default=t.gear_ratio)
+    m.add_argument("--pinion-radius-m", type=float, default=t.pinion_radius_m)
+    m.add_argument("--efficiency", type=float, default=t.efficiency)
+    m.add_argument("--max-current-a", type=float, default=1.0, help="clamp (%(default)s A)")
+
+
+DEFAULT_GAIN = {"paper": 0.3, "normalized": 2.5}
+
+
+def controller_settings(args: argparse.Namespace) -> ControllerSettings:
+    """Build the settings from parsed flags; raises ConfigError naming a bad one."""
+    gain = args.gain if args.gain is not None else DEFAULT_GAIN[args.law]
+    return ControllerSettings(
+        control=ControlSettings(
+            law=args.law,
+            phi_target=args.phi_target,
+            gain=gain,
+            min_grip_force_n=args.min_grip_force_n,
+            max_grip_force_n=args.max_grip_force_n,
+            max_rate_n_per_s=args.max_rate_n_per_s,
+        ),
+        transmission=Transmission(
+            torque_constant_nm_per_a=args.torque_constant_nm_per_a,
+            gear_ratio=args.gear_ratio,
+            pinion_radius_m=args.pinion_radius_m,
+            efficiency=args.efficiency,
+        ),
+        initial_grip_force_n=args.initial_grip_force_n,
+        max_current_a=args.max_current_a,
+        stale_after_ms=args.stale_after_ms,
+    )

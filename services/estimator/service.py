@@ -1,0 +1,279 @@
+"""The estimator service: frames and wrench in, one slip estimate per frame out.
+
+Keys in: ``camera/frame`` (Frame), ``force/wrench`` (Wrench).
+Key out: ``estimator/slip`` (SlipEstimate), stamped with the frame's capture time.
+Queryable: ``estimator/template``: re-register the neutral template from the
+next ``template_frames`` frames (reply: JSON).
+
+Per frame: measure the contact (common.vision), compare it with the neutral
+template (eccentricity), look up the wrench at the frame's stamp (interpolated
+between its neighbours), and invert for phi (common.estimation). A frame whose
+wrench has not arrived yet waits up to ``max_wait_ms``; every failure is
+published as an invalid estimate with its reason, except frames older than the
+wrench buffer, which are dropped and counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from common import keys
+from common.config import RigSettings
+from common.errors import ConfigError, ContactImageError
+from common.estimation import SlipResult, estimate_slip
+from common.messages import Frame, SlipEstimate, Wrench
+from common.runtime import Runtime
+from common.vision import ContactMeasurement, Template, analyze_contact
+from services.estimator.alignment import Aligned, Lookup, WrenchBuffer, WrenchSample
+
+log = logging.getLogger(__name__)
+
+NAN = math.nan
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    """The estimator's settings; ``rig`` holds the finger and camera constants."""
+
+    rig: RigSettings = field(default_factory=RigSettings)
+    max_skew_ms: float = 5.0
+    max_wait_ms: float = 20.0
+    template_frames: int = 10
+    template_file: str | None = None
+    wrench_buffer: int = 4096
+
+    def __post_init__(self) -> None:
+        if not self.max_skew_ms > 0:
+            raise ConfigError(f"max_skew_ms = {self.max_skew_ms!r}: must be > 0")
+        if not self.max_wait_ms >= 0:
+            raise ConfigError(f"max_wait_ms = {self.max_wait_ms!r}: must be >= 0")
+        if not 1 <= self.template_frames <= 10_000:
+            raise ConfigError(f"template_frames = {self.template_frames!r}: must be in [1, 10000]")
+
+
+@dataclass
+class _Pending:
+    frame_seq: int
+    stamp_ns: int
+    deadline_ns: int
+    measurement: ContactMeasurement
+    ecc: tuple[float, float]
+
+
+def load_template_image(path: str) -> np.ndarray:
+    """Read a template image file as grey. Raises ConfigError when it cannot."""
+    if not Path(path).is_file():
+        raise ConfigError(f"--template {path}: no such file")
+    image = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
+    if image is None:
+        raise ConfigError(f"--template {path}: not an image OpenCV can read")
+    return image
+
+
+class EstimatorService:
+    """Frames + wrench -> SlipEstimate, one per frame (see the module docstring)."""
+
+    name = "estimator"
+
+    def __init__(self, settings: EstimatorSettings) -> None:
+        self.settings = settings
+        vision = settings.rig.vision
+        self._threshold: int | str = "auto" if vision.threshold is None else vision.threshold
+        self.buffer = WrenchBuffer(settings.wrench_buffer, int(settings.max_skew_ms * 1e6))
+        self.template: Template | None = None
+        self._template_images: list[np.ndarray] = []
+        self._pending: deque[_Pending] = deque()
+        self._last_frame: tuple[int, int] | None = None  # (seq, stamp) of the newest frame
+        self.dropped_too_old = 0
+        self.dropped_duplicate = 0
+        self.published = 0
+        self.rt: Runtime | None = None
+        if settings.template_file:
+            image = load_template_image(settings.template_file)
+            self.template = self._make_template([image])
+
+    # ------------------------------------------------------------------ wiring
+    def attach(self, rt: Runtime) -> None:
+        self.rt = rt
+        rt.subscribe(keys.WRENCH, Wrench, self.on_wrench)
+        rt.subscribe(keys.FRAME, Frame, self.on_frame)
+        rt.queryable("estimator/template", self.on_template_query)
+        rt.every(max(self.settings.max_wait_ms / 4.0, 1.0) * 1e-3, self.on_tick)
+
+    def close(self) -> None:
+        """Publish what is still waiting, as timed out, so no frame goes unanswered."""
+        while self._pending:
+            p = self._pending.popleft()
+            self._publish_invalid(p.frame_seq, p.stamp_ns, "wrench_timeout", p.measurement, p.ecc)
+
+    # ------------------------------------------------------------------ template
+    def _make_template(self, images: list[np.ndarray]) -> Template:
+        vision = self.settings.rig.vision
+        return Template.from_frames(images, threshold=self._threshold, method=vision.method)  # type: ignore[arg-type]
+
+    def on_template_query(self, payload: bytes | None) -> bytes:
+        """Re-register the template from the next frames; replies JSON."""
+        self.template = None
+        self._template_images = []
+        n = self.settings.template_frames
+        log.info("template re-registration requested: averaging the next %s frames", n)
+        return json.dumps({"status": "registering", "frames": n}).encode()
+
+    # ------------------------------------------------------------------ inputs
+    def on_wrench(self, msg: Wrench) -> None:
+        self.buffer.add(
+            WrenchSample(msg.stamp_ns, msg.seq, tuple(msg.force_n), tuple(msg.torque_nm), msg.valid)  # type: ignore[arg-type]
+        )
+        self._resolve_pending()
+
+    def on_tick(self) -> None:
+        self._resolve_pending()
+
+    def on_frame(self, msg: Frame) -> None:
+        if self._last_frame is not None and (
+            msg.seq == self._last_frame[0] or msg.stamp_ns <= self._last_frame[1]
+        ):
+            self.dropped_duplicate += 1  # a repeated or older frame is not new data
+            return
+        self._last_frame = (msg.seq, msg.stamp_ns)
+        image = msg.image()
+        if self.template is None:
+            self._template_images.append(image.copy())
+            if len(self._template_images) < self.settings.template_frames:
+                self._publish_invalid(msg.seq, msg.stamp_ns, "registering_template")
+                return
+            try:
+                self.template = self._make_template(self._template_images)
+            except ContactImageError as err:
+                self._template_images = []
+                self._publish_invalid(msg.seq, msg.stamp_ns, f"template_{err.reason}")
+                return
+            finally:
+                self._template_images = []
+            log.info("template registered: radius %.2f px", self.template.measurement.contact_radius_px)
+        vision = self.settings.rig.vision
+        try:
+            measurement = analyze_contact(image, threshold=self._threshold, method=vision.method)  # type: ignore[arg-type]
+        except ContactImageError as err:
+            self._publish_invalid(msg.seq, msg.stamp_ns, err.reason)
+            return
+        ecc = self.template.eccentricity(measurement)
+        assert self.rt is not None
+        deadline = self.rt.now_ns() + int(self.settings.max_wait_ms * 1e6)
+        self._pending.append(_Pending(msg.seq, msg.stamp_ns, deadline, measurement, ecc))
+        self._resolve_pending()
+
+    # ------------------------------------------------------------------ output
+    def _resolve_pending(self) -> None:
+        if not self._pending:
+            return
+        assert self.rt is not None
+        now = self.rt.now_ns()
+        while self._pending:
+            p = self._pending[0]
+            status, aligned = self.buffer.lookup(p.stamp_ns)
+            if status in (Lookup.WAIT, Lookup.EMPTY) and now < p.deadline_ns:
+                return  # frames resolve in order: the rest are newer still
+            self._pending.popleft()
+            if status is Lookup.OK:
+                assert aligned is not None
+                self._publish_estimate(p, aligned)
+            elif status is Lookup.TOO_OLD:
+                self.dropped_too_old += 1
+                log.debug("frame %s older than the wrench buffer: dropped", p.frame_seq)
+            elif status in (Lookup.WAIT, Lookup.EMPTY):
+                reason = "wrench_timeout" if status is Lookup.WAIT else "no_wrench"
+                self._publish_invalid(p.frame_seq, p.stamp_ns, reason, p.measurement, p.ecc)
+            else:
+                self._publish_invalid(p.frame_seq, p.stamp_ns, status.value, p.measurement, p.ecc)
+
+    def _radius_m(self, m: ContactMeasurement) -> float:
+        return m.contact_radius_px / self.settings.rig.vision.pixels_per_m
+
+    def _publish_estimate(self, p: _Pending, w: Aligned) -> None:
+        rig = self.settings.rig
+        f_l = math.hypot(w.force_n[0], w.force_n[1])
+        a_m = self._radius_m(p.measurement)
+        r: SlipResult = estimate_slip(p.ecc[0], p.ecc[1], a_m, f_l, rig.finger, rig.vision.eccentricity)
+        self._publish(
+            SlipEstimate(
+                stamp_ns=p.stamp_ns,
+                phi=r.phi,
+                gamma=r.gamma,
+                alpha=r.alpha,
+                contact_radius_m=a_m,
+                eccentricity=p.ecc,
+                displacement_m=r.displacement_m,
+                tangential_force_n=f_l,
+                normal_force_n=abs(w.force_n[2]),
+                valid=r.valid,
+                reason=r.reason,
+                frame_seq=p.frame_seq,
+                wrench_skew_ns=w.skew_ns,
+            )
+        )
+
+    def _publish_invalid(
+        self,
+        frame_seq: int,
+        stamp_ns: int,
+        reason: str,
+        m: ContactMeasurement | None = None,
+        ecc: tuple[float, float] = (NAN, NAN),
+    ) -> None:
+        self._publish(
+            SlipEstimate(
+                stamp_ns=stamp_ns,
+                phi=NAN,
+                gamma=NAN,
+                alpha=NAN,
+                contact_radius_m=self._radius_m(m) if m is not None else NAN,
+                eccentricity=ecc,
+                displacement_m=NAN,
+                tangential_force_n=NAN,
+                normal_force_n=NAN,
+                valid=False,
+                reason=reason,
+                frame_seq=frame_seq,
+                wrench_skew_ns=-1,
+            )
+        )
+
+    def _publish(self, msg: SlipEstimate) -> None:
+        assert self.rt is not None
+        self.published += 1
+        self.rt.publish(keys.SLIP, msg)
+
+
+def add_estimator_args(parser: argparse.ArgumentParser) -> None:
+    """The estimator's own flags (the finger and camera flags come from common.config)."""
+    d = EstimatorSettings()
+    g = parser.add_argument_group("estimator")
+    g.add_argument("--max-skew-ms", type=float, default=d.max_skew_ms,
+                   help="a wrench neighbour farther than this from the frame stamp: invalid (%(default)s)")
+    g.add_argument("--max-wait-ms", type=float, default=d.max_wait_ms,
+                   help="how long a frame waits for the wrench to reach its stamp (%(default)s)")
+    g.add_argument("--template-frames", type=int, default=d.template_frames,
+                   help="neutral frames averaged into the template (%(default)s)")
+    g.add_argument("--template", default=None, metavar="FILE",
+                   help="a neutral image to use as the template instead of the first frames")
+
+
+def estimator_settings(args: argparse.Namespace, rig: RigSettings) -> EstimatorSettings:
+    """Settings from parsed flags; raises ConfigError naming a bad one."""
+    return EstimatorSettings(
+        rig=rig,
+        max_skew_ms=args.max_skew_ms,
+        max_wait_ms=args.max_wait_ms,
+        template_frames=args.template_frames,
+        template_file=args.template,
+    )
