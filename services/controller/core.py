@@ -13,38 +13,7 @@ from dataclasses import dataclass
 
 from common.control import ControlSettings, friction_estimate, grip_step
 from common.errors import ConfigError
-
-
-@dataclass(frozen=True)
-class Transmission:
-    """Motor current -> slider force: f = I k_t N eta / r.
-
-    Defaults: a Maxon RE 25 class motor (k_t 23.2 mN*m/A) on a 19:1 gearhead,
-    a 6 mm pinion, 70 % efficiency: about 51 N per ampere.
-    """
-
-    torque_constant_nm_per_a: float = 0.0232
-    gear_ratio: float = 19.0
-    pinion_radius_m: float = 0.006
-    efficiency: float = 0.7
-
-    def __post_init__(self) -> None:
-        for name in ("torque_constant_nm_per_a", "gear_ratio", "pinion_radius_m"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ConfigError(f"{name} = {value!r}: must be a finite number > 0")
-        if not 0 < self.efficiency <= 1:
-            raise ConfigError(f"efficiency = {self.efficiency!r}: must be in (0, 1]")
-
-    @property
-    def newtons_per_amp(self) -> float:
-        return self.torque_constant_nm_per_a * self.gear_ratio * self.efficiency / self.pinion_radius_m
-
-    def current_for_force_a(self, grip_force_n: float) -> float:
-        return grip_force_n / self.newtons_per_amp
-
-    def force_for_current_n(self, current_a: float) -> float:
-        return current_a * self.newtons_per_amp
+from common.transmission import Transmission
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,8 @@ from common import keys
 from common.control import LAWS, ControlSettings
 from common.messages import CurrentCommand, GripCommand, SlipEstimate, Wrench
 from common.runtime import Runtime
-from services.controller.core import Decision, GripController, Transmission
+from common.transmission import Transmission
+from services.controller.core import Decision, GripController
 
 log = logging.getLogger(__name__)
 

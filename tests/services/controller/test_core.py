@@ -4,7 +4,8 @@ import pytest
 
 from common.control import ControlSettings
 from common.errors import ConfigError
-from services.controller.core import GripController, Transmission
+from common.transmission import Transmission
+from services.controller.core import GripController
 
 MS = 1_000_000
 
