@@ -394,15 +394,15 @@ class ZenohRuntime(_BaseRuntime):
     # -- lifecycle
 
     def open(self) -> ZenohRuntime:
-        """Open the session, declare the liveliness token, start the status timer.
-        Raises ConfigError if zenoh cannot open (e.g. the listen port is taken)."""
+        """Open the session and start the status timer (the liveliness token is declared
+        by ``run()``, once the service has attached). Raises ConfigError if zenoh cannot
+        open (e.g. the listen port is taken)."""
         if self._session is not None:
             return self
         try:
             self._session = zenoh.open(self._config)
         except Exception as err:  # zenoh.ZError: bad endpoint, port in use...
             raise ConfigError(f"cannot open the zenoh session: {err}") from err
-        self._token = self._session.liveliness().declare_token(keys.alive_key(self.rig, self.service))
         self._start_status()
         log.info("%s up on rig %s (zenoh id %s)", self.service, self.rig, self._session.zid())
         return self
@@ -465,9 +465,12 @@ class ZenohRuntime(_BaseRuntime):
             self._cond.notify_all()
 
     def run(self) -> int:
-        """Run handlers, timers and queued work on this thread until ``request_stop``;
-        returns the exit code given to it (0 by default)."""
-        self.session  # noqa: B018 -- raises if not open
+        """Declare the liveliness token, then run handlers, timers and queued work on
+        this thread until ``request_stop``; returns the exit code given to it (0 by default)."""
+        session = self.session  # raises if not open
+        if self._token is None:
+            # Declared now, after attach(): "alive" means subscribed and running.
+            self._token = session.liveliness().declare_token(keys.alive_key(self.rig, self.service))
         while not self._stop_requested:
             work: tuple[Callable[..., None], tuple[Any, ...]] | None = None
             with self._cond:
