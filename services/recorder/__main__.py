@@ -1,0 +1,170 @@
+"""``slipgrip record -o FILE.mcap [--keys EXPR]`` (= ``python -m services.recorder``).
+
+Flags in, Recorder out. Exit codes: 0 finished cleanly, 1 the file could not be
+written or finished (unwritable path, full disk), 2 bad flags.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.metadata
+import logging
+import os
+import shlex
+import signal
+import socket
+import sys
+import time
+from types import FrameType
+from typing import Any
+
+from common import keys
+from common.config import add_rig_args, rig_settings
+from common.errors import ConfigError
+from common.runtime import ZenohRuntime
+from common.transport import add_common_args, zenoh_config_from_args
+from services.recorder.mcapio import DEFAULT_CHUNK_SIZE_BYTES, RecordingError
+from services.recorder.recorder import SERVICE, Recorder, RecorderConfig
+
+log = logging.getLogger("services.recorder")
+
+# Samples waiting for the service thread: about 7 s at 200 fps + 2 kHz, so a
+# stall of the recorder's thread never drops messages (the runtime's default,
+# 1024, is half a second at that rate).
+QUEUE_SIZE = 16384
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="slipgrip record", description="Record the rig's keys to an MCAP file."
+    )
+    parser.add_argument("-o", "--output", required=True, metavar="FILE.mcap", help="file to write")
+    parser.add_argument(
+        "--keys", default=None, metavar="EXPR",
+        help="zenoh key expression to record (default slipgrip/<rig>/**)",
+    )
+    parser.add_argument(
+        "--chunk-age-s", type=float, default=0.5,
+        help="write a chunk once it holds data this old (s, default %(default)s): "
+        "what a kill can lose",
+    )
+    parser.add_argument(
+        "--chunk-size-bytes", type=int, default=DEFAULT_CHUNK_SIZE_BYTES,
+        help="uncompressed size bound of a chunk (default %(default)s)",
+    )
+    parser.add_argument(
+        "--duration-s", type=float, default=None,
+        help="stop by itself after this many seconds (default: until SIGINT/SIGTERM)",
+    )
+    add_common_args(parser)
+    add_rig_args(parser)
+    return parser
+
+
+def _version() -> str:
+    try:
+        return importlib.metadata.version("slipgrip")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def _flat(prefix: str, value: Any, out: dict[str, str]) -> None:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        for f in dataclasses.fields(value):
+            _flat(f"{prefix}{f.name}.", getattr(value, f.name), out)
+        return
+    out[prefix.rstrip(".")] = "auto" if value is None else str(value)
+
+
+def file_metadata(args: argparse.Namespace, argv: list[str], key_expr: str) -> dict[str, dict[str, str]]:
+    """The metadata records written at the start of a recording. Raises ConfigError."""
+    settings: dict[str, str] = {}
+    _flat("", rig_settings(args), settings)
+    return {
+        "slipgrip": {
+            "version": _version(),
+            "command_line": shlex.join(["slipgrip", "record", *argv]),
+            "rig": args.rig,
+            "keys": key_expr,
+            "host": socket.gethostname(),
+            "pid": str(os.getpid()),
+            "start_ns": str(time.time_ns()),
+            "rig_config_file": args.config or "",
+        },
+        "rig_settings": settings,
+    }
+
+
+def main(argv: list[str]) -> int:
+    """Entry point of ``slipgrip record``; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    try:
+        key_expr = args.keys or f"{keys.prefix(args.rig)}/**"
+        config = RecorderConfig(
+            path=args.output,
+            key_expr=key_expr,
+            chunk_size_bytes=args.chunk_size_bytes,
+            chunk_age_s=args.chunk_age_s,
+            metadata=file_metadata(args, argv, key_expr),
+        )
+        zconf = zenoh_config_from_args(args)
+    except (ConfigError, ValueError) as err:
+        log.error("record: %s", err)
+        return 2
+    try:
+        recorder = Recorder(config)  # creates the file: a bad path fails here
+    except RecordingError as err:
+        log.error("record: %s", err)
+        return 1
+    return run(recorder, args.rig, zconf, duration_s=args.duration_s)
+
+
+def run(recorder: Recorder, rig: str, zconf: Any, *, duration_s: float | None = None) -> int:
+    """Run the recorder on a ZenohRuntime until SIGINT/SIGTERM (or ``duration_s``),
+    then finish the file. Returns 0, or 1 if the file could not be written.
+
+    Like ``common.runtime.run_service``, with a deeper sample queue.
+    """
+    rt = ZenohRuntime(SERVICE, rig, zconf, queue_size=QUEUE_SIZE)
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        if rt.stop_requested:
+            os._exit(1)  # a second signal: the clean stop is stuck
+        rt.request_stop(0)
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    code = 0
+    try:
+        try:
+            rt.open()
+            recorder.attach(rt)
+            if duration_s is not None:
+                rt.call_later(duration_s, lambda: rt.request_stop(0))
+            code = rt.run()
+        except ConfigError as err:
+            log.error("record: %s", err)
+            code = 2
+        finally:
+            rt.close()  # no more samples: then the file can be finished
+            try:
+                recorder.close()
+            except RecordingError as err:
+                log.error("record: %s: %s", recorder.config.path, err)
+                code = 1
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if recorder.error is not None:
+        code = 1
+    if rt.dropped:
+        log.error("record: the service thread fell behind and dropped %s samples", rt.dropped)
+    log.info("recorder stopped (exit %s)", code)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,193 @@
+"""The recorder as a real process on a real zenoh session (loopback, no multicast)."""
+
+from __future__ import annotations
+
+import errno
+import io
+import json
+import os
+import signal
+import time
+
+import pytest
+
+from common import messages as m
+from services.recorder import mcapio
+from services.recorder.recorder import Recorder, RecorderConfig, SeqTracker, WriterThread
+from tests.services.recorder import helpers as h
+from tests.services.recorder.conftest import free_port, wait_for, wait_matching
+
+WRENCH = "slipgrip/rig0/force/wrench"
+FRAME = "slipgrip/rig0/camera/frame"
+
+
+def _stats(session) -> dict:
+    for reply in session.get("slipgrip/rig0/recorder/stats", timeout=2.0):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())
+    return {}
+
+
+def _received(session, key: str) -> int:
+    return _stats(session).get("messages", {}).get(key, 0)
+
+
+def _start_recorder(procs, path, *extra: str):
+    port = free_port()
+    proc = procs(["-m", "services.recorder", "-o", str(path),
+                  "--listen", f"tcp/127.0.0.1:{port}", *extra], name="recorder")
+    return proc, port
+
+
+def test_sigint_finishes_the_file_with_gaps_in_metadata(procs, session_to, tmp_path):
+    path = tmp_path / "rec.mcap"
+    proc, port = _start_recorder(procs, path)
+    session = session_to(port)
+    wrench_pub = session.declare_publisher(WRENCH)
+    frame_pub = session.declare_publisher(FRAME)
+    wait_matching(wrench_pub)
+    wait_matching(frame_pub)
+    t0 = time.time_ns()
+    sent = {}
+    for i in range(60):
+        stamp = t0 + i * 1_000_000
+        if i not in (20, 21, 22):  # three wrenches never sent: a gap of 3
+            payload = m.encode(h.wrench(i, stamp))
+            wrench_pub.put(payload)
+            sent[(WRENCH, i)] = (payload, stamp)
+        if i % 5 == 0:
+            payload = m.encode(h.frame(i // 5, stamp))
+            frame_pub.put(payload)
+            sent[(FRAME, i // 5)] = (payload, stamp)
+    wait_for(lambda: _received(session, WRENCH) == 57 and _received(session, FRAME) == 12,
+             15, "the recorder to take every message")
+    stats = _stats(session)
+    assert stats["seq_gaps"] == {WRENCH: 3, FRAME: 0}
+    proc.signal(signal.SIGINT)
+    assert proc.wait(15) == 0, proc.output()
+
+    check = mcapio.check_file(path)  # every CRC, and the summary agrees
+    assert check.complete
+    assert check.message_counts[WRENCH] == 57 and check.message_counts[FRAME] == 12
+    assert check.schemas[FRAME] == ("slipgrip.Frame", "jsonschema")
+    got = {(msg.key, msg.seq): msg for msg in mcapio.iter_messages(path)
+           if msg.key in (WRENCH, FRAME)}
+    assert set(got) == set(sent)
+    for k, (payload, stamp) in sent.items():
+        assert got[k].payload == payload  # byte-identical
+        assert got[k].publish_time_ns == stamp  # publish time = stamp_ns
+        assert got[k].log_time_ns >= t0  # log time = receive time
+    meta = mcapio.read_metadata(path)
+    assert meta["recorder"][f"gaps/{WRENCH}"] == "3"
+    assert meta["recorder"]["total_gaps"] == "3"
+    assert meta["slipgrip"]["command_line"].startswith("slipgrip record -o ")
+    assert meta["slipgrip"]["rig"] == "rig0"
+    assert meta["rig_settings"]["finger.youngs_modulus_pa"] == "50000.0"
+
+
+def test_sigkill_keeps_every_chunk_older_than_the_age_bound(procs, session_to, tmp_path):
+    path = tmp_path / "killed.mcap"
+    proc, port = _start_recorder(procs, path, "--chunk-age-s", "0.2")
+    session = session_to(port)
+    pub = session.declare_publisher(WRENCH)
+    wait_matching(pub)
+    t0 = time.time_ns()
+    for i in range(200):
+        pub.put(m.encode(h.wrench(i, t0 + i)))
+    wait_for(lambda: _received(session, WRENCH) == 200, 15, "the recorder to take 200 wrenches")
+
+    # small messages only: the chunk (4 MiB) never fills, so only its age gets it written
+    def on_disk() -> int:
+        try:
+            return sum(1 for msg in mcapio.iter_messages(path) if msg.key == WRENCH)
+        except mcapio.RecordingError:
+            return 0
+
+    wait_for(lambda: on_disk() == 200, 15, "the aged chunk to reach the file")
+    for i in range(200, 260):  # in the open chunk when the kill comes
+        pub.put(m.encode(h.wrench(i, t0 + i)))
+    proc.signal(signal.SIGKILL)
+    assert proc.wait(10) == -signal.SIGKILL
+
+    assert not mcapio.is_complete(path)
+    seqs = [msg.seq for msg in mcapio.iter_messages(path, validate_crcs=True) if msg.key == WRENCH]
+    assert seqs[:200] == list(range(200))
+    assert seqs == list(range(len(seqs)))  # whatever else survived is a clean prefix
+    meta = mcapio.read_metadata(path)
+    assert meta["slipgrip"]["keys"] == "slipgrip/rig0/**"
+
+
+def test_unwritable_path_exits_non_zero(procs, tmp_path):
+    proc, _ = _start_recorder(procs, tmp_path / "missing" / "dir" / "x.mcap")
+    assert proc.wait(30) == 1
+    assert "cannot create" in proc.output()
+
+
+def test_full_disk_exits_non_zero(procs):
+    proc, _ = _start_recorder(procs, "/dev/full")
+    assert proc.wait(30) == 1
+    assert "No space left" in proc.output()
+
+
+def test_bad_flags_exit_2(procs, tmp_path):
+    proc, _ = _start_recorder(procs, tmp_path / "x.mcap", "--chunk-age-s", "0")
+    assert proc.wait(30) == 2
+    assert "chunk_age_s" in proc.output()
+
+
+class _FillsUp(io.RawIOBase):
+    """A file that takes ``room`` bytes, then fails every write with ENOSPC."""
+
+    def __init__(self, room: int) -> None:
+        self.room = room
+        self.data = bytearray()
+
+    def writable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        return len(self.data)  # only tell() is used: the position is the end
+
+    def write(self, b) -> int:
+        if len(self.data) + len(b) > self.room:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        self.data += b
+        return len(b)
+
+
+def test_disk_full_mid_recording_is_reported_not_swallowed():
+    errors: list[str] = []
+    stream = _FillsUp(room=20_000)
+    writer = mcapio.RecordingWriter(io.BufferedWriter(stream, buffer_size=1024))
+    thread = WriterThread(writer, chunk_age_s=0.05, max_queue_bytes=1 << 24,
+                          on_error=errors.append)
+    thread.start()
+    for i in range(200):
+        thread.put(WRENCH, m.encode(h.wrench(i, i)) + os.urandom(400), i, i, i)
+    wait_for(lambda: errors, 10, "the writer to report the full disk")
+    assert "No space left" in errors[0]
+    assert not thread.put(WRENCH, b"x", 0, 0, 0)  # no more accepted
+    with pytest.raises(mcapio.RecordingError, match="No space left"):
+        thread.stop({})
+
+
+def test_recorder_counts_gaps_and_bad_headers():
+    recorder = Recorder(RecorderConfig(path="/dev/null", key_expr="slipgrip/rig0/**"))
+    recorder.on_sample(WRENCH, m.encode(h.wrench(0, 1)), 5)
+    recorder.on_sample(WRENCH, m.encode(h.wrench(4, 2)), 6)
+    recorder.on_sample(WRENCH, b"not msgpack", 7)
+    assert recorder.seq.gaps == {WRENCH: 3}
+    assert recorder.rejected == 1
+    recorder.close()
+
+
+def test_seq_tracker_counts_gaps_and_restarts():
+    tracker = SeqTracker()
+    for seq in (0, 1, 2, 5, 6, 0, 1, 3):
+        tracker.observe("k", seq)
+    assert tracker.gaps == {"k": 3}  # 3, 4; then 2 after the restart
+    assert tracker.restarts == {"k": 1}
+    assert tracker.as_metadata()["messages/k"] == "8"
