@@ -1,0 +1,425 @@
+"""``slipgrip replay FILE.mcap``: publish a recording's messages on their keys, in time.
+
+Each message goes out on its key (after ``--remap``), with the payload exactly
+as recorded, at its original log-time offset divided by ``--rate``. A reader
+thread decompresses ahead into a bounded queue, so the publishing thread only
+sleeps and publishes; times are absolute from the start of a pass, so sleep
+errors do not add up. With ``--loop`` the recording starts again right after
+its last message, until SIGINT/SIGTERM. A progress line goes to stderr.
+
+Replaying ``camera/frame`` and ``force/wrench`` into a running estimator is how
+a changed estimator is tried on a real experiment:
+
+    slipgrip replay run.mcap --keys 'slipgrip/*/camera/frame' --keys 'slipgrip/*/force/wrench'
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any, TextIO
+
+from services.recorder.mcapio import (
+    RecordedMessage,
+    RecordingError,
+    iter_messages,
+    key_filter,
+    recording_path,
+)
+
+log = logging.getLogger(__name__)
+
+SERVICE = "replay"
+LINGER_S = 0.3  # after the last message, before the session closes
+_END = object()
+
+
+def parse_remap(text: str) -> tuple[str, str]:
+    """``OLD=NEW`` as a pair of key prefixes. Raises ValueError on a malformed rule."""
+    old, sep, new = text.partition("=")
+    old, new = old.strip().rstrip("/"), new.strip().rstrip("/")
+    if not sep or not old or not new:
+        raise ValueError(f"--remap {text!r}: expected OLD=NEW, e.g. slipgrip/rig0=slipgrip/rig1")
+    if any(c in old + new for c in "*$?#"):
+        raise ValueError(f"--remap {text!r}: prefixes are plain keys, no wildcards")
+    return old, new
+
+
+def remap_key(key: str, remaps: list[tuple[str, str]]) -> str:
+    """``key`` with the first matching prefix replaced (whole chunks only).
+
+    ``slipgrip/rig0=slipgrip/rig1`` maps ``slipgrip/rig0/force/wrench`` to
+    ``slipgrip/rig1/force/wrench`` but leaves ``slipgrip/rig00/...`` alone.
+    """
+    for old, new in remaps:
+        if key == old:
+            return new
+        if key.startswith(old + "/"):
+            return new + key[len(old):]
+    return key
+
+
+@dataclass
+class ReplaySettings:
+    """What to replay and how fast."""
+
+    path: str
+    rate: float = 1.0
+    loop: bool = False
+    keys: list[str] = field(default_factory=list)  # zenoh key expressions; empty: every key
+    start_offset_s: float = 0.0
+    remaps: list[tuple[str, str]] = field(default_factory=list)
+    prefetch_s: float = 2.0  # how far ahead of the publisher the reader decompresses
+
+    def __post_init__(self) -> None:
+        if not 1e-3 <= self.rate <= 1e4:
+            raise ValueError(f"--rate {self.rate}: must be in [0.001, 10000]")
+        if self.start_offset_s < 0:
+            raise ValueError(f"--start-offset {self.start_offset_s}: must be >= 0 s")
+
+    def wanted(self) -> Callable[[str], bool]:
+        """Predicate on recorded (not remapped) keys."""
+        filters = [key_filter(expr) for expr in self.keys]
+        if not filters:
+            return lambda key: True
+        return lambda key: any(f(key) for f in filters)
+
+
+def schedule(settings: ReplaySettings) -> Iterator[tuple[int, RecordedMessage]]:
+    """One pass over the recording: ``(due_ns, message)``, due_ns from the start of the pass.
+
+    ``due_ns`` is the message's log time after the first kept one (the start
+    offset counts from the first message of the file), divided by the rate.
+    Raises RecordingError if the file cannot be read.
+    """
+    wanted = settings.wanted()
+    offset_ns = round(settings.start_offset_s * 1e9)
+    t_file0: int | None = None
+    t_pass0: int | None = None
+    for msg in iter_messages(recording_path(settings.path)):
+        if t_file0 is None:
+            t_file0 = msg.log_time_ns
+        if msg.log_time_ns - t_file0 < offset_ns or not wanted(msg.key):
+            continue
+        if t_pass0 is None:
+            t_pass0 = msg.log_time_ns
+        yield round((msg.log_time_ns - t_pass0) / settings.rate), msg
+
+
+@dataclass
+class ReplayProgress:
+    """Counters of a replay, read by the progress line and the tests."""
+
+    published: int = 0
+    passes: int = 0
+    late_ns_max: int = 0
+    position_s: float = 0.0  # recording time of the last message, from the start of the pass
+    finished: bool = False
+    error: str | None = None
+
+
+class Replayer:
+    """Publishes a recording through ``publish(full_key, payload)`` on its own thread.
+
+    ``publish`` must be safe to call from that thread (a zenoh publisher is).
+    ``on_done()`` is called from the thread when the replay ends by itself.
+    """
+
+    def __init__(
+        self,
+        settings: ReplaySettings,
+        publish: Callable[[str, bytes], None],
+        *,
+        on_done: Callable[[], None] = lambda: None,
+        progress_stream: TextIO | None = None,
+    ) -> None:
+        self.settings = settings
+        self.progress = ReplayProgress()
+        self._publish = publish
+        self._on_done = on_done
+        self._stop = threading.Event()
+        self._progress_stream = progress_stream
+        self._thread = threading.Thread(target=self._run, name="replay", daemon=True)
+        self._threads: list[threading.Thread] = []
+
+    def start(self) -> None:
+        # a reader thread decompressing chunks must not hold the GIL for the
+        # default 5 ms while a message is due
+        sys.setswitchinterval(0.0005)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Ask the replay to stop; returns at once (``join`` waits)."""
+        self._stop.set()
+
+    def join(self, timeout_s: float | None = None) -> bool:
+        """Wait for the end of the replay; True if it has ended."""
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()
+
+    def _reader(self, out: queue.Queue[Any]) -> None:
+        """Fill ``out`` with (due_ns, message), then _END (or the error text)."""
+        try:
+            for item in schedule(self.settings):
+                while not self._stop.is_set():
+                    try:
+                        out.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if self._stop.is_set():
+                    return
+        except RecordingError as err:
+            out.put(("error", str(err)))
+            return
+        out.put(_END)
+
+    def _one_pass(self) -> bool:
+        """Publish the recording once; False when stopped or failed."""
+        # bounded by count: about prefetch_s of a 2.2 kHz recording
+        ahead: queue.Queue[Any] = queue.Queue(maxsize=max(64, int(self.settings.prefetch_s * 2500)))
+        reader = threading.Thread(target=self._reader, args=(ahead,), name="replay-reader",
+                                  daemon=True)
+        reader.start()
+        self._threads.append(reader)
+        remaps = self.settings.remaps
+        start_ns: int | None = None
+        last_progress = 0.0
+        while not self._stop.is_set():
+            try:
+                item = ahead.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            if item is _END:
+                return True
+            if item[0] == "error":
+                self.progress.error = item[1]
+                log.error("replay stopped: %s", item[1])
+                return False
+            due_ns, msg = item
+            if start_ns is None:
+                start_ns = time.monotonic_ns()
+            target_ns = start_ns + due_ns
+            while True:
+                wait_ns = target_ns - time.monotonic_ns()
+                if wait_ns <= 0 or self._stop.is_set():
+                    break
+                self._stop.wait(min(wait_ns, 200_000_000) * 1e-9)
+            if self._stop.is_set():
+                return False
+            late_ns = time.monotonic_ns() - target_ns
+            self.progress.late_ns_max = max(self.progress.late_ns_max, late_ns)
+            self._publish(remap_key(msg.key, remaps), msg.payload)
+            self.progress.published += 1
+            self.progress.position_s = due_ns * self.settings.rate * 1e-9
+            now = time.monotonic()
+            if self._progress_stream is not None and now - last_progress >= 0.25:
+                last_progress = now
+                self._show_progress()
+        return False
+
+    def _show_progress(self, end: str = "") -> None:
+        stream = self._progress_stream
+        if stream is None:
+            return
+        p = self.progress
+        stream.write(
+            f"\rreplay pass {p.passes + 1}: {p.position_s:8.2f} s of recording, "
+            f"{p.published} messages, x{self.settings.rate:g}{end}"
+        )
+        stream.flush()
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                completed = self._one_pass()
+                if not completed:
+                    break
+                self.progress.passes += 1
+                if self.progress.published == 0:
+                    self.progress.error = "no message of the recording matches --keys/--start-offset"
+                    log.error("replay: %s", self.progress.error)
+                    break
+                if not self.settings.loop:
+                    break
+        except Exception as err:  # a publish failure: report it, do not die silently
+            self.progress.error = f"{type(err).__name__}: {err}"
+            log.exception("replay failed")
+        finally:
+            self.progress.finished = True
+            self._show_progress(end="\n")
+            for t in self._threads:
+                t.join(timeout=1.0)
+            self._on_done()
+
+
+class ReplayService:
+    """The replay as a slipgrip service: publishes through ``rt.publish_raw``."""
+
+    def __init__(self, settings: ReplaySettings, progress_stream: TextIO | None = None) -> None:
+        self.settings = settings
+        self._progress_stream = progress_stream
+        self.replayer: Replayer | None = None
+        self._rt: Any = None
+
+    def attach(self, rt: Any) -> None:
+        self._rt = rt
+        self.replayer = Replayer(
+            self.settings,
+            rt.publish_raw,
+            on_done=lambda: rt.call_soon(self._done),
+            progress_stream=self._progress_stream,
+        )
+        self.replayer.start()
+
+    def _done(self) -> None:
+        if self.replayer is not None and self.replayer.progress.error:
+            self._rt.report_error(self.replayer.progress.error)
+            self._rt.request_stop(1)
+            return
+        # the last samples are in zenoh's queue: let them leave before the session closes
+        self._rt.call_later(LINGER_S, lambda: self._rt.request_stop(0))
+
+    def close(self) -> None:
+        if self.replayer is not None:
+            self.replayer.stop()
+            self.replayer.join(timeout_s=5.0)
+
+    @property
+    def error(self) -> str | None:
+        return self.replayer.progress.error if self.replayer is not None else None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="slipgrip replay",
+        description="Publish a recording's messages on their keys with their original timing.",
+    )
+    parser.add_argument("file", help="recording (MCAP)")
+    parser.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1)")
+    parser.add_argument("--loop", action="store_true", help="start again at the end, until stopped")
+    parser.add_argument(
+        "--keys", action="append", default=[], metavar="EXPR",
+        help="only keys matching this zenoh key expression (repeatable; default every key)",
+    )
+    parser.add_argument(
+        "--start-offset", type=float, default=0.0, metavar="S",
+        help="skip the first S seconds of the recording",
+    )
+    parser.add_argument(
+        "--remap", action="append", default=[], metavar="OLD=NEW",
+        help="publish keys under prefix OLD under NEW instead, e.g. slipgrip/rig0=slipgrip/sim1",
+    )
+    return parser
+
+
+def wait_for_services(rt: Any, services: list[str], timeout_s: float,
+                      stop: threading.Event) -> list[str]:
+    """Wait until every ``slipgrip/<rig>/alive/<service>`` token is alive; returns the
+    services still missing at ``timeout_s`` (empty when all came up).
+
+    A service declares its subscriptions before its liveliness token is seen
+    here on the same link, so once the token is there nothing published is lost.
+    The runtime has no liveliness query, so this one uses its session.
+    """
+    from common import keys
+
+    missing = list(services)
+    deadline = time.monotonic() + timeout_s
+    while missing and not stop.is_set() and time.monotonic() < deadline:
+        for service in list(missing):
+            token = keys.alive_key(rt.rig, service)
+            replies = rt.session.liveliness().get(token, timeout=0.5)
+            if any(reply.ok is not None for reply in replies):
+                missing.remove(service)
+        if missing:
+            stop.wait(0.05)
+    return missing
+
+
+class _WaitingReplayService(ReplayService):
+    """ReplayService that first waits for named services to be up."""
+
+    def __init__(self, settings: ReplaySettings, wait_for: list[str], wait_timeout_s: float,
+                 progress_stream: TextIO | None = None) -> None:
+        super().__init__(settings, progress_stream)
+        self._wait_for = wait_for
+        self._wait_timeout_s = wait_timeout_s
+        self._stop_waiting = threading.Event()
+        self._waiter: threading.Thread | None = None
+
+    def attach(self, rt: Any) -> None:
+        if not self._wait_for:
+            super().attach(rt)
+            return
+        self._rt = rt
+
+        def wait_then_start() -> None:
+            missing = wait_for_services(rt, self._wait_for, self._wait_timeout_s,
+                                        self._stop_waiting)
+            if self._stop_waiting.is_set():
+                return
+            if missing:
+                text = f"not up after {self._wait_timeout_s} s: {', '.join(missing)}"
+                log.error("replay: %s", text)
+                rt.call_soon(lambda: (rt.report_error(text), rt.request_stop(1)))
+                return
+            rt.call_soon(lambda: ReplayService.attach(self, rt))
+
+        self._waiter = threading.Thread(target=wait_then_start, name="replay-wait", daemon=True)
+        self._waiter.start()
+
+    def close(self) -> None:
+        self._stop_waiting.set()
+        if self._waiter is not None:
+            self._waiter.join(timeout=5.0)
+        super().close()
+
+
+def main(argv: list[str]) -> int:
+    """Entry point of ``slipgrip replay``; returns the exit code (0 done, 1 failed, 2 bad flags)."""
+    from common.runtime import run_service
+    from common.transport import add_common_args
+
+    parser = build_parser()
+    parser.add_argument(
+        "--wait-for", action="append", default=[], metavar="SERVICE",
+        help="start once slipgrip/<rig>/alive/SERVICE is up (repeatable), e.g. estimator",
+    )
+    parser.add_argument("--wait-timeout-s", type=float, default=30.0,
+                        help="how long --wait-for waits (default %(default)s s)")
+    parser.add_argument("--quiet", action="store_true", help="no progress line")
+    add_common_args(parser)
+    args = parser.parse_args(argv)
+    try:
+        remaps = [parse_remap(text) for text in args.remap]
+        settings = ReplaySettings(
+            path=str(recording_path(args.file)), rate=args.rate, loop=args.loop, keys=args.keys,
+            start_offset_s=args.start_offset, remaps=remaps,
+        )
+        for expr in settings.keys:
+            key_filter(expr)  # a malformed expression fails here, not on the thread
+    except RecordingError as err:
+        print(f"slipgrip replay: {err}", file=sys.stderr)
+        return 1
+    except Exception as err:  # ValueError, or zenoh's error for a bad key expression
+        print(f"slipgrip replay: {err}", file=sys.stderr)
+        return 2
+    service = _WaitingReplayService(
+        settings, args.wait_for, args.wait_timeout_s,
+        progress_stream=None if args.quiet else sys.stderr,
+    )
+    code = run_service(service, args, name=SERVICE)
+    if code == 0 and service.error:
+        code = 1
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
