@@ -340,6 +340,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="constant torque tx,ty,tz in N*m (default 0,0,0)",
     )
     parser.add_argument(
+        "--load-after",
+        type=int,
+        default=0,
+        metavar="N",
+        help="report zero load for the first N gauge requests, then --force-n/--torque-nm "
+        "(lets a tare see the unloaded sensor; default 0)",
+    )
+    parser.add_argument(
         "--noise-counts",
         type=float,
         default=0.0,
@@ -362,9 +370,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     bus = open_bus(args)
     try:
-        board = SimulatedNetCanOem(
-            bus, config, constant(tuple(args.force_n) + tuple(args.torque_nm))
+        load = tuple(args.force_n) + tuple(args.torque_nm)
+        source = (
+            scripted([(args.load_after, (0.0,) * 6), (1, load)])
+            if args.load_after > 0
+            else constant(load)
         )
+        board = SimulatedNetCanOem(bus, config, source)
         board.status = args.status
 
         def _on_signal(signum: int, _frame: FrameType | None) -> None:
