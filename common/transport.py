@@ -96,8 +96,9 @@ def zenoh_config(
     conf.insert_json5("mode", json.dumps(mode))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
-    if listen_list:
-        conf.insert_json5("listen/endpoints", json.dumps(listen_list))
+    if listen_list or (config_file is None and mode == "client"):
+        # zenoh's default is a per-mode table listening on every interface; replace it.
+        conf.insert_json5("listen/endpoints", json.dumps(listen_list or []))
     return conf
 
 
