@@ -131,6 +131,7 @@ class InProcessBus:
 
     def step(self) -> bool:
         """Run the next event (advancing the clock to it); False if there is none."""
+        self._close_stopping()  # a stop requested from outside an event
         with self._lock:
             if not self._heap:
                 return False
@@ -179,6 +180,8 @@ class InProcessBus:
             return rt._answer(handler, payload)
         except Exception as err:
             raise DeviceError(f"{full} replied with an error: {type(err).__name__}: {err}") from err
+        finally:
+            self._close_stopping()  # a handler that asked to stop is closed once it returns
 
     def close(self) -> None:
         """Close every service added with ``add`` (last added first) and every runtime."""
