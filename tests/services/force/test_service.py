@@ -1,0 +1,254 @@
+"""The force service and the simulated board as separate processes on the loopback CAN bus.
+
+Real processes (``python -m services.force``, ``python -m services.force.simulated``),
+a real python-can-remote server, real zenoh sessions on 127.0.0.1.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+import zenoh
+
+from common.canbus import LoopbackCanServer, open_bus
+from common.messages import Status, Wrench, decode
+from services.force.protocol import Calibration
+from services.force.simulated import DEFAULT_MATRIX
+from tests.conftest import (
+    ProcessManager,
+    ServiceProcess,
+    find_free_port,
+    loopback_config,
+    wait_until,
+)
+
+LOAD = (1.0, -2.0, -10.0, 0.02, -0.03, 0.01)
+
+
+@pytest.fixture
+def can_server() -> Iterator[LoopbackCanServer]:
+    with LoopbackCanServer() as server:
+        yield server
+
+
+class Listener:
+    """A zenoh session connected to the service, keeping what arrives (callbacks only append)."""
+
+    def __init__(self, session: zenoh.Session, rig: str) -> None:
+        self.session = session
+        self.rig = rig
+        self._lock = threading.Lock()
+        self.wrenches: list[Wrench] = []
+        self.statuses: list[Status] = []
+        self._subs = [
+            session.declare_subscriber(f"slipgrip/{rig}/force/wrench", self._on_wrench),
+            session.declare_subscriber(f"slipgrip/{rig}/force/status", self._on_status),
+        ]
+
+    def _on_wrench(self, sample: zenoh.Sample) -> None:
+        msg = decode(sample.payload.to_bytes(), Wrench)
+        with self._lock:
+            self.wrenches.append(msg)
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        msg = decode(sample.payload.to_bytes(), Status)
+        with self._lock:
+            self.statuses.append(msg)
+
+    def snapshot(self) -> list[Wrench]:
+        with self._lock:
+            return list(self.wrenches)
+
+    def last_error(self) -> str:
+        with self._lock:
+            return " | ".join(s.last_error or "" for s in self.statuses)
+
+    def query(self, key: str) -> Any:
+        def ask() -> Any:
+            for reply in self.session.get(f"slipgrip/{self.rig}/{key}", timeout=2.0):
+                if reply.ok is not None:
+                    return json.loads(reply.ok.payload.to_bytes())
+            return None
+
+        return wait_until(ask, 10.0, 0.05, what=f"a reply on {key}")
+
+
+@pytest.fixture
+def service_port() -> int:
+    return find_free_port()
+
+
+@pytest.fixture
+def listener(service_port: int, rig_name: str) -> Iterator[Listener]:
+    with zenoh.open(loopback_config(connect=[f"tcp/127.0.0.1:{service_port}"])) as session:
+        yield Listener(session, rig_name)
+
+
+def start_board(
+    processes: ProcessManager, server: LoopbackCanServer, *extra: str
+) -> ServiceProcess:
+    board = processes.python("-m", "services.force.simulated", *server.args, *extra, name="board")
+    board.wait_for_output("simulated Net CAN OEM board", 20.0)
+    return board
+
+
+def start_service(
+    processes: ProcessManager, server: LoopbackCanServer, port: int, rig: str, *extra: str
+) -> ServiceProcess:
+    return processes.python(
+        "-m",
+        "services.force",
+        *server.args,
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+        "--rig",
+        rig,
+        *extra,
+        name="force",
+    )
+
+
+def one_count_si() -> np.ndarray:
+    matrix = np.asarray(DEFAULT_MATRIX, dtype=np.float32).astype(float)
+    return Calibration(matrix, 1_000_000, 1_000_000).one_count_si()
+
+
+def wrench_vector(w: Wrench) -> np.ndarray:
+    return np.array([*w.force_n, *w.torque_nm])
+
+
+def test_published_wrench_equals_the_simulated_one(
+    processes: ProcessManager,
+    can_server: LoopbackCanServer,
+    service_port: int,
+    rig_name: str,
+    listener: Listener,
+) -> None:
+    force = ",".join(str(v) for v in LOAD[:3])
+    torque = ",".join(str(v) for v in LOAD[3:])
+    board = start_board(
+        processes, can_server, "--force-n", force, "--torque-nm", torque, "--load-after", "150"
+    )
+    service = start_service(processes, can_server, service_port, rig_name, "--tare-samples", "100")
+
+    def loaded() -> list[Wrench]:
+        return [w for w in listener.snapshot() if w.force_n[2] < -5.0][:100]
+
+    samples = wait_until(
+        lambda: len(loaded()) >= 100 and loaded(), 30.0, 0.05, "100 loaded wrenches"
+    )
+    tolerance = one_count_si()
+    now_ns = time.time_ns()
+    for w in samples:
+        assert w.valid and w.status == 0
+        assert np.all(np.abs(wrench_vector(w) - np.array(LOAD)) <= tolerance + 1e-12), w
+        assert abs(now_ns - w.stamp_ns) < 30e9  # CLOCK_REALTIME ns
+    stamps = [w.stamp_ns for w in listener.snapshot()]
+    assert all(b > a for a, b in zip(stamps, stamps[1:], strict=False))
+    # The first published samples, during which the board was unloaded, read zero.
+    first = listener.snapshot()[0]
+    assert np.all(np.abs(wrench_vector(first)) <= tolerance + 1e-12), first
+
+    # Stray traffic on the bus is counted, never fatal.
+    with open_bus(can_server.settings) as stray:
+        stray.send(can.Message(arbitration_id=0x7F1, is_error_frame=True, is_extended_id=False))
+        stray.send(can.Message(arbitration_id=0x181, data=bytes(8), is_extended_id=False))
+        stats = wait_until(
+            lambda: (
+                (s := listener.query("force/stats"))
+                and s["bus"]["error_frames"] >= 1
+                and s["bus"]["foreign_frames"] >= 1
+                and s
+            ),
+            10.0,
+            0.1,
+            "the stray frames in force/stats",
+        )
+    assert stats["tares"] == 1 and stats["serial"] == "FT24117"
+
+    # Tare again under load: the load is the new zero.
+    reply = listener.query("force/tare")
+    assert reply == {"tare": "started", "samples": 100}
+    wait_until(lambda: listener.query("force/stats")["tares"] == 2, 10.0, 0.1, "the second tare")
+    count = len(listener.snapshot())
+    wait_until(lambda: len(listener.snapshot()) > count + 20, 10.0, 0.02, "wrenches after the tare")
+    after = listener.snapshot()[-1]
+    assert np.all(np.abs(wrench_vector(after)) <= tolerance + 1e-12), after
+
+    assert service.stop() == 0
+    assert board.stop() == 0
+
+
+def test_status_bits_make_the_wrench_invalid_and_are_named(
+    processes: ProcessManager,
+    can_server: LoopbackCanServer,
+    service_port: int,
+    rig_name: str,
+    listener: Listener,
+) -> None:
+    board = start_board(processes, can_server, "--status", "0x8040")
+    service = start_service(processes, can_server, service_port, rig_name, "--tare-samples", "0")
+    wrenches = wait_until(listener.snapshot, 30.0, 0.05, "a wrench")
+    assert not wrenches[0].valid
+    assert wrenches[0].status == 0x8040
+    wait_until(
+        lambda: "bad_active_calibration, any_error" in listener.last_error(),
+        10.0,
+        0.05,
+        "the status bits named in force/status",
+    )
+    assert service.stop() == 0
+    assert board.stop() == 0
+
+
+def test_missing_replies_become_a_fault_and_recover(
+    processes: ProcessManager,
+    can_server: LoopbackCanServer,
+    service_port: int,
+    rig_name: str,
+    listener: Listener,
+) -> None:
+    board = start_board(processes, can_server)
+    service = start_service(
+        processes, can_server, service_port, rig_name, "--tare-samples", "10", "--fault-after", "5"
+    )
+    wait_until(listener.snapshot, 30.0, 0.05, "a wrench")
+    assert board.stop(signal.SIGTERM) == 0
+    wait_until(
+        lambda: "no reply to 5 polls in a row" in listener.last_error(), 10.0, 0.05, "the fault"
+    )
+    assert service.alive
+    before = len(listener.snapshot())
+    board = start_board(processes, can_server)
+    wait_until(lambda: len(listener.snapshot()) > before + 50, 20.0, 0.05, "wrenches again")
+    stats = listener.query("force/stats")
+    assert stats["missed"] >= 5 and stats["faults"] == 1 and not stats["in_fault"]
+    assert service.stop() == 0
+    assert board.stop() == 0
+
+
+def test_id_collision_with_the_drive_is_a_clear_error(processes: ProcessManager) -> None:
+    proc = processes.python("-m", "services.force", "--base-id", "0x20", "--drive-node-id", "1")
+    assert proc.wait(30.0) == 2
+    out = proc.output()
+    assert "CAN ID 0x201" in out
+    assert "the F/T sensor (--base-id 0x20) (opcode 1)" in out
+    assert "the drive (--drive-node-id 1) (RPDO1)" in out
+
+
+def test_no_sensor_on_the_bus_fails_start_up(
+    processes: ProcessManager, can_server: LoopbackCanServer, service_port: int, rig_name: str
+) -> None:
+    proc = start_service(
+        processes, can_server, service_port, rig_name, "--startup-timeout-ms", "50"
+    )
+    assert proc.wait(30.0) == 1
+    assert "read serial number: 0 of 1 replies within 50.0 ms" in proc.output()
