@@ -172,8 +172,9 @@ class Epos4Master:
         self._emcy_callbacks: list[Callable[[int], None]] = []
 
     # --- start-up ----------------------------------------------------------------------
-    def start(self) -> None:
-        """Configure the drive, start SYNC and bring it to operation enabled."""
+    def start(self, enable: bool = True) -> None:
+        """Configure the drive and start SYNC; with ``enable``, bring it to operation
+        enabled (on failure the master is closed again: 0 A, disabled)."""
         self._network.add_node(self.node)
         self.node.emcy.add_callback(self._on_emcy)
         try:
@@ -198,6 +199,8 @@ class Epos4Master:
         self._stop.clear()
         self._thread = threading.Thread(target=self._cycle, name="epos4-sync", daemon=True)
         self._thread.start()
+        if not enable:
+            return
         try:
             self.enable()
         except DeviceError:
