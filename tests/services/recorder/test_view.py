@@ -1,0 +1,104 @@
+"""The live Foxglove server as a real process: a WebSocket client subscribes and gets a frame."""
+
+from __future__ import annotations
+
+import json
+import struct
+import threading
+import time
+
+import pytest
+
+from common import messages as m
+from common.render import render_contact
+from services.recorder.view import overlay_contact
+from tests.services.recorder import helpers as h
+from tests.services.recorder.conftest import free_port, wait_for, wait_matching
+from tests.services.recorder.wsclient import BINARY, TEXT, WebSocketClient
+
+FRAME = "slipgrip/rig0/camera/frame"
+WRENCH = "slipgrip/rig0/force/wrench"
+
+
+def _connect(port: int) -> WebSocketClient:
+    holder: list[WebSocketClient] = []
+
+    def try_connect() -> bool:
+        try:
+            holder.append(WebSocketClient("127.0.0.1", port,
+                                          ["foxglove.sdk.v1", "foxglove.websocket.v1"]))
+        except OSError:
+            return False
+        return True
+
+    wait_for(try_connect, 30, "the Foxglove server to accept connections")
+    return holder[0]
+
+
+def test_websocket_client_subscribes_and_receives_a_frame(procs, session_to):
+    zport, wport = free_port(), free_port()
+    procs(["-m", "services.recorder.view", "--listen", f"tcp/127.0.0.1:{zport}",
+           "--port", str(wport), "--image-rate-hz", "100"], name="view")
+    session = session_to(zport)
+    frame_pub = session.declare_publisher(FRAME)
+    wrench_pub = session.declare_publisher(WRENCH)
+    wait_matching(frame_pub)
+    client = _connect(wport)
+    image = render_contact(width=160, height=120, radius_px=30, dot_px=(80, 60))
+    stop = threading.Event()
+
+    def publish() -> None:  # until the test has what it waits for
+        seq = 0
+        while not stop.is_set():
+            frame_pub.put(m.encode(m.Frame.from_image(image, time.time_ns(), seq=seq)))
+            wrench_pub.put(m.encode(h.wrench(seq, time.time_ns())))
+            seq += 1
+            stop.wait(0.05)
+
+    publisher = threading.Thread(target=publish, daemon=True)
+    publisher.start()
+    try:
+        channels: dict[int, dict] = {}
+        subscribed: dict[int, str] = {}
+        got: dict[str, bytes] = {}
+        deadline = time.monotonic() + 30
+        while len(got) < 2 and time.monotonic() < deadline:
+            opcode, data = client.recv()
+            if opcode == TEXT:
+                msg = json.loads(data)
+                if msg.get("op") == "advertise":
+                    new = []
+                    for ch in msg["channels"]:
+                        channels[ch["id"]] = ch
+                        if ch["topic"] in ("/" + FRAME, "/" + WRENCH) and ch["id"] not in subscribed.values():
+                            sub_id = len(subscribed) + 1
+                            subscribed[sub_id] = ch["topic"]
+                            new.append({"id": sub_id, "channelId": ch["id"]})
+                    if new:
+                        client.send(json.dumps({"op": "subscribe", "subscriptions": new}).encode())
+            elif opcode == BINARY and data[0] == 1:  # message data
+                sub_id, log_time = struct.unpack_from("<IQ", data, 1)
+                got.setdefault(subscribed[sub_id], data[13:])
+        assert set(got) == {"/" + FRAME, "/" + WRENCH}, channels
+    finally:
+        stop.set()
+        publisher.join(5)
+        client.close()
+    frame_channel = next(c for c in channels.values() if c["topic"] == "/" + FRAME)
+    assert frame_channel["schemaName"] == "foxglove.RawImage"
+    # the frame arrives with the overlay: rgb8, the pixels of the contact inside
+    drawn, encoding = overlay_contact(image)
+    assert encoding == "rgb8"
+    assert drawn.tobytes() in got["/" + FRAME]
+    assert image.tobytes() not in got["/" + FRAME]
+    wrench = json.loads(got["/" + WRENCH])
+    assert wrench["tangential_force_n"] == pytest.approx(0.5)
+    wrench_channel = next(c for c in channels.values() if c["topic"] == "/" + WRENCH)
+    assert wrench_channel["encoding"] == "json"
+    assert wrench_channel["schemaName"] == "slipgrip.Wrench"
+
+
+def test_overlay_leaves_an_image_without_contact_alone():
+    blank = render_contact(width=64, height=48, radius_px=0)
+    same, encoding = overlay_contact(blank)
+    assert encoding == "mono8" and same is blank
