@@ -452,6 +452,7 @@ class ZenohRuntime(_BaseRuntime):
             self._queue.append((fn, args))
             self._cond.notify()
         if overflow:
+            self._last_error = f"service thread behind: dropped {self._dropped} work items so far"
             self._warn_limited(
                 "queue", "%s: service thread behind, dropped %s work items so far", self.service, self._dropped
             )
@@ -500,8 +501,11 @@ class ZenohRuntime(_BaseRuntime):
     def _send(self, full_key: str, payload: bytes) -> None:
         pub = self._publishers.get(full_key)
         if pub is None:
-            pub = self.session.declare_publisher(full_key, encoding=self._encoding)
-            self._publishers[full_key] = pub
+            with self._lock:  # publish() may come from a device thread too
+                pub = self._publishers.get(full_key)
+                if pub is None:
+                    pub = self.session.declare_publisher(full_key, encoding=self._encoding)
+                    self._publishers[full_key] = pub
         pub.put(payload)
 
     def _add_subscription(self, key_expr: str, deliver: Callable[[str, bytes, int], None]) -> None:
@@ -521,7 +525,7 @@ class ZenohRuntime(_BaseRuntime):
         def on_query(query: zenoh.Query) -> None:
             # Replying later, from the service thread, is allowed: the query stays
             # open until drop().
-            self._enqueue(self._reply, query, full_key, handler)
+            self._enqueue(self._guard, "query " + self._label(full_key), self._reply, query, full_key, handler)
 
         self._declared.append(self.session.declare_queryable(full_key, on_query))
 
