@@ -303,6 +303,7 @@ class Epos4Master:
                     f"{self.config.state_timeout_s} s (state {state.name if state else '?'}, "
                     f"statusword 0x{fb.statusword:04X})")
             if state == obj.State.FAULT:
+                self._learn_error_code()
                 logger.info("EPOS4 node %d in fault %s: fault reset", self.config.node_id,
                             fb.fault)
                 fault_resets += 1
@@ -319,6 +320,22 @@ class Epos4Master:
                 self._command(obj.CW_ENABLE_OPERATION)
             else:  # not ready, switch on disabled, unknown
                 self._command(obj.CW_SHUTDOWN)
+
+    def _learn_error_code(self) -> None:
+        """Read 0x603F when the drive is in fault and no EMCY told us why (it
+        faulted before we listened)."""
+        with self._lock:
+            known = self._emcy_code is not None
+        if known:
+            return
+        try:
+            code = self.read_error_code()
+        except (SdoCommunicationError, SdoAbortedError) as err:
+            logger.warning("cannot read the error code 0x603F: %s", err)
+            return
+        with self._lock:
+            if self._emcy_code is None and code:
+                self._emcy_code = code
 
     def _command(self, controlword: int) -> None:
         """Send ``controlword`` and wait until a statusword sampled after it arrived."""

@@ -286,6 +286,10 @@ class SimulatedEpos4:
             logger.debug("drive %d: %s -> %s", self.node.id, self._state.name, state.name)
         self._state = state
         self._state_since = time.monotonic()
+        if state not in obj.POWERED_STATES:
+            # Power stage off: the winding current dies within microseconds.
+            self._i0_a = 0.0
+            self._t0 = self._state_since
         self._update_target()
         self._send_event_tpdos()
 
