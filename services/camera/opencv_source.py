@@ -43,13 +43,20 @@ _FIX_HINT = (
 )
 
 
-def realtime_offset_ns() -> int:
-    """CLOCK_REALTIME minus CLOCK_MONOTONIC now, nanoseconds (bracketed read, so
-    the error is half the time between the two realtime readings)."""
-    before = time.time_ns()
-    mono = time.monotonic_ns()
-    after = time.time_ns()
-    return (before + after) // 2 - mono
+def realtime_offset_ns(tries: int = 3) -> int:
+    """CLOCK_REALTIME minus CLOCK_MONOTONIC now, nanoseconds.
+
+    Each try brackets one monotonic reading between two realtime ones; the
+    narrowest bracket wins, so a preemption in the middle of one try does not
+    put milliseconds of error into a stamp."""
+    best_width, best = -1, 0
+    for _ in range(tries):
+        before = time.time_ns()
+        mono = time.monotonic_ns()
+        after = time.time_ns()
+        if best_width < 0 or after - before < best_width:
+            best_width, best = after - before, (before + after) // 2 - mono
+    return best
 
 
 def _video_devices() -> list[str]:
@@ -70,6 +77,7 @@ class OpenCVCamera(Camera):
         self._capture: cv2.VideoCapture | None = None
         self._pending: tuple[np.ndarray, int] | None = None  # first frame, read by connect()
         self._last_stamp_ns = 0
+        self._last_driver_ms = 0.0
         self.stamp_source = "driver" if config.driver_stamp else "read_time"
         # what the device actually gives, after connect()
         self.width = 0
@@ -186,10 +194,11 @@ class OpenCVCamera(Camera):
             )
         stamp_ns = self._stamp(read_ns)
         if stamp_ns <= self._last_stamp_ns:
-            # the driver handed the same buffer again: not a new capture
-            raise DeviceError(
-                f"camera {self.device_name} gave a frame stamped {stamp_ns} ns, not after "
-                f"the previous one ({self._last_stamp_ns} ns)"
+            # a repeated buffer is caught on the driver's clock in _stamp; here only
+            # CLOCK_REALTIME itself can have stepped back (NTP): say so, carry on
+            logger.warning(
+                "camera %s: stamp %d ns not after the previous %d ns; did the system clock step?",
+                self.device_name, stamp_ns, self._last_stamp_ns,
             )
         self._last_stamp_ns = stamp_ns
         return to_grey(image, f"camera {self.device_name}"), stamp_ns
@@ -200,6 +209,12 @@ class OpenCVCamera(Camera):
             return fallback_ns
         assert self._capture is not None
         driver_ms = float(self._capture.get(cv2.CAP_PROP_POS_MSEC))
+        if 0.0 < driver_ms <= self._last_driver_ms:
+            # compared on the driver's own clock: the realtime offset may step
+            raise DeviceError(
+                f"camera {self.device_name} gave a frame with driver stamp {driver_ms:.3f} ms, "
+                f"not after the previous one ({self._last_driver_ms:.3f} ms)"
+            )
         stamp_ns = int(driver_ms * 1e6) + realtime_offset_ns()
         age_ns = read_ns - stamp_ns
         if driver_ms <= 0.0 or not -_MAX_DRIVER_LEAD_NS <= age_ns <= _MAX_DRIVER_AGE_NS:
@@ -210,6 +225,7 @@ class OpenCVCamera(Camera):
             )
             self.stamp_source = "read_time"
             return fallback_ns
+        self._last_driver_ms = driver_ms
         return stamp_ns
 
     def read(self) -> tuple[np.ndarray, int]:
