@@ -213,7 +213,9 @@ def _dot_at_edge(filled: np.ndarray) -> bool:
         defects = cv2.convexityDefects(contour, hull)
     except cv2.error:
         return False
-    return defects is not None and float(defects[:, 0, 3].max()) / 256.0 > 1.5
+    if defects is None or defects.size == 0:
+        return False
+    return float(np.asarray(defects).reshape(-1, 4)[:, 3].max()) / 256.0 > 1.5
 
 
 # --------------------------------------------------------------------------- analysis
@@ -404,10 +406,13 @@ def _analyze(
         outer = cv2.dilate(filled, _kernel(k))
         inner_ring = interior - cv2.erode(interior, _kernel(5))
         outer_ring = cv2.dilate(outer, _kernel(5)) - outer
-        # The dot (and 2 px around it, its blurred edge) is contact.
+        # The dot (and 2 px around it, its blurred edge) is contact, except on
+        # the outermost pixel of the binary contact (a dot this close to the
+        # edge is partly cut by it, and its grey levels cannot tell the two apart).
+        inside = cv2.erode(filled, _kernel(3))
         dot_zone = np.zeros_like(filled)
         dot_zone[oy : oy + bh, ox : ox + bw] = sg.holes
-        dot_zone = cv2.dilate(dot_zone, _kernel(5)) & filled
+        dot_zone = cv2.dilate(dot_zone, _kernel(5)) & inside
         fg_fit = _plane_fit(g, inner_ring & (1 - dot_zone))
         bg_fit = _plane_fit(g, outer_ring)
         if fg_fit is None or bg_fit is None:
@@ -428,10 +433,10 @@ def _analyze(
         cov[band] = (g[band] - bg[band]) / span[band]
         cov[dot_zone.astype(bool)] = 1.0
 
-        # Dot: centroid of the darkness around the hole, inside the contact's interior.
+        # Dot: centroid of the darkness around the hole, inside the contact.
         wx0, wy0 = max(0, hx - 2), max(0, hy - 2)
         wx1, wy1 = min(cw, hx + hw + 2), min(ch, hy + hh + 2)
-        dark = (fg[wy0:wy1, wx0:wx1] - g[wy0:wy1, wx0:wx1]) * interior[wy0:wy1, wx0:wx1]
+        dark = (fg[wy0:wy1, wx0:wx1] - g[wy0:wy1, wx0:wx1]) * inside[wy0:wy1, wx0:wx1]
         total = float(dark.sum())
         if total > 0:
             dot_x = float(dark.sum(axis=0) @ xs[wx0:wx1]) / total
@@ -542,18 +547,22 @@ class Template:
         threshold: Literal["auto"] | int = "auto",
         method: Method = "subpixel",
         median_ksize: int = 5,
-        **options: float,
+        *,
+        edge_band_px: int = 3,
+        min_contrast: float = 30.0,
+        min_contact_area_px: int = 50,
+        min_dot_area_px: int = 3,
     ) -> Template:
-        """Average neutral frames (all the same shape) and analyse the mean.
+        """Average neutral frames (all of one shape) and analyse the mean.
 
-        ``options`` are the keyword options of ``analyze_contact``.
+        The arguments after ``frames`` are those of ``analyze_contact``; use the
+        same ones for the targets.
 
         Raises:
-            ContactImageError: "bad_image" (no frames, or frames of different
-                shapes or not uint8), or any reason ``analyze_contact`` raises.
+            ContactImageError: "bad_image" (no frames, frames of different
+                shapes, not uint8), or any reason ``analyze_contact`` raises.
             ValueError: an argument out of range.
         """
-        edge_band_px = int(options.pop("edge_band_px", 3))
         _check_args(threshold, method, median_ksize, edge_band_px)
         acc: np.ndarray | None = None
         n = 0
@@ -578,12 +587,10 @@ class Template:
             method,
             median_ksize,
             edge_band_px,
-            float(options.pop("min_contrast", 30.0)),
-            int(options.pop("min_contact_area_px", 50)),
-            int(options.pop("min_dot_area_px", 3)),
+            min_contrast,
+            min_contact_area_px,
+            min_dot_area_px,
         )
-        if options:
-            raise ValueError(f"unknown template options {sorted(options)}")
         log.debug("template from %s frames: %s", n, measurement)
         return cls(measurement=measurement, image=mean, n_frames=n)
 
