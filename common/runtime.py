@@ -16,9 +16,9 @@ Two implementations keep the same behaviour, the bookkeeping being shared here i
 Both publish ``Status`` on ``<service>/status`` every second: ``rates_hz`` holds
 ``"out:<key>"`` (published) and ``"in:<key>"`` (received, good or bad) in messages
 per second over the last status period, ``rejected`` the number of payloads that
-failed ``decode`` (or that a handler rejected by raising MessageError) since start,
-``last_error`` the last error text. Keys are relative to the rig when they are
-under its prefix, full otherwise.
+failed ``decode`` since start, ``last_error`` the last error text (a rejection, a
+handler that raised, ``report_error``, dropped work). Keys are relative to the rig
+when they are under its prefix, full otherwise.
 """
 
 from __future__ import annotations
@@ -296,12 +296,12 @@ class _BaseRuntime(Runtime):
         log.warning(fmt, *args, exc_info=exc)
 
     def _guard(self, label: str, fn: Callable[..., None], *args: Any) -> None:
-        """Run a handler; a MessageError is a rejection, anything else is logged and,
-        on a runtime that raises errors (tests), re-raised."""
+        """Run a handler; an exception is logged (rate-limited) and kept in last_error,
+        or, on a runtime that raises errors (tests), re-raised. It is not a rejection:
+        only a payload that fails decode is (a MessageError here is more likely the
+        service's own bad publish, a bug to surface, not to count)."""
         try:
             fn(*args)
-        except MessageError as err:
-            self._reject(label, err.reason)
         except Exception as err:
             self._last_error = f"{label}: {type(err).__name__}: {err}"
             if self._raise_errors:
