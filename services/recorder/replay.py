@@ -151,7 +151,7 @@ class Replayer:
     def start(self) -> None:
         # a reader thread decompressing chunks must not hold the GIL for the
         # default 5 ms while a message is due
-        sys.setswitchinterval(0.0005)
+        sys.setswitchinterval(0.0002)
         self._thread.start()
 
     def stop(self) -> None:
@@ -189,6 +189,12 @@ class Replayer:
         reader.start()
         self._threads.append(reader)
         remaps = self.settings.remaps
+        # let the reader get ahead before the clock starts: the start of a pass is
+        # when it decompresses hardest
+        deadline = time.monotonic() + 5.0
+        while (not ahead.full() and reader.is_alive() and not self._stop.is_set()
+               and time.monotonic() < deadline):
+            self._stop.wait(0.01)
         start_ns: int | None = None
         last_progress = 0.0
         while not self._stop.is_set():
