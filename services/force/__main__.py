@@ -31,6 +31,9 @@ def main(argv: list[str] | None = None) -> int:
         logging.basicConfig()
         logging.getLogger("force").error("%s", err)
         return 2
+    # The poll thread wakes every period and must get the GIL at once; the default
+    # 5 ms switch interval would let another thread keep it for longer than a period.
+    sys.setswitchinterval(min(sys.getswitchinterval(), 0.25 / settings.rate_hz))
     return run_service(ForceService(settings), args)
 
 

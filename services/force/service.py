@@ -241,6 +241,10 @@ class _Poller(threading.Thread):
             except DeviceError as err:
                 self._deliver(partial(service._on_bus_error, str(err)))
                 self._stop_event.wait(0.1)  # a broken bus: do not spin
+            except Exception as err:  # a bug must not stop the polling silently
+                log.exception("F/T poll failed")
+                self._deliver(partial(service._on_bus_error, f"poll failed: {err!r}"))
+                self._stop_event.wait(0.1)
             else:
                 self._deliver(partial(service._on_sample, sample, late_ns))
             deadline += period
