@@ -111,17 +111,18 @@ class FileCamera(Camera):
         return to_grey(image, str(path))
 
     def read(self) -> tuple[np.ndarray, int]:
+        if not self.is_connected:
+            raise DeviceError("file camera is not connected; call connect() first")
+        # the frame is taken at the deadline; decoding time is not part of its age
+        stamp_ns = self.clock_ns()
         if self._images is not None:
             if self._index >= len(self._images):
                 if not self.config.loop:
                     raise EndOfStream(f"end of {self.config.path} after {self.frames_read} frames")
                 self._index = 0
             image = self._load(self._images[self._index])
-        elif self._video is not None:
-            image = self._read_video()
         else:
-            raise DeviceError("file camera is not connected; call connect() first")
-        stamp_ns = self.clock_ns()
+            image = self._read_video()
         self._index += 1
         self.frames_read += 1
         return image, stamp_ns
