@@ -3,7 +3,10 @@
 In the manner of zenoh-python's examples/common: one function adds the flags, one
 turns them into a config. With no flags a program is a zenoh peer on 127.0.0.1 only:
 it listens on a free loopback port, multicast scouting is off and gossip scouting is
-on, so peers that reach one another (``--connect``) learn about the rest.
+on, so peers that reach one another (``--connect``) learn about the rest. Two
+programs started with no flags at all do not find each other: give one ``--listen``
+and the others ``--connect``, or run a router (``python -m common.transport``, on
+tcp/127.0.0.1:7447) and ``--connect tcp/127.0.0.1:7447`` everything to it.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from common.keys import DEFAULT_RIG, prefix
 
 MODES = ("peer", "client", "router")
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"  # a free loopback port, chosen by the OS
+DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"  # zenoh's usual router port, loopback only
 
 
 def add_common_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -114,3 +118,44 @@ def zenoh_config_from_args(args: argparse.Namespace) -> zenoh.Config:
         listen=getattr(args, "listen", None) or None,
         config_file=getattr(args, "zenoh_config", None),
     )
+
+
+def run_router(argv: list[str] | None = None) -> int:
+    """``python -m common.transport [--listen ENDPOINT ...]``: a zenoh router on loopback
+    for services to ``--connect`` to, until SIGINT/SIGTERM. Default listen endpoint
+    ``tcp/127.0.0.1:7447``. Returns the exit code (0 on a signal, 2 on bad flags)."""
+    import logging
+    import signal
+    import threading
+
+    parser = argparse.ArgumentParser(prog="python -m common.transport", description=run_router.__doc__)
+    add_common_args(parser)
+    parser.set_defaults(mode="router")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    log = logging.getLogger("common.transport")
+    if not args.listen and args.zenoh_config is None:
+        args.listen = [DEFAULT_ROUTER_LISTEN]
+    try:
+        conf = zenoh_config_from_args(args)
+    except ConfigError as err:
+        log.error("%s", err)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, frame: stop.set())
+    try:
+        session = zenoh.open(conf)
+    except Exception as err:  # zenoh.ZError: port in use, bad endpoint
+        log.error("cannot open the zenoh %s: %s", args.mode, err)
+        return 2
+    with session:
+        log.info("zenoh %s up on %s (id %s)", args.mode, ", ".join(args.listen) or "the configured endpoints", session.zid())
+        while not stop.wait(0.2):
+            pass
+    log.info("zenoh %s stopped", args.mode)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_router())

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -12,7 +14,7 @@ import zenoh
 
 from common.errors import ConfigError
 from common.transport import add_common_args, zenoh_config_from_args
-from tests.conftest import wait_until
+from tests.conftest import ProcessManager, wait_until
 
 
 def parse(*argv: str) -> argparse.Namespace:
@@ -113,3 +115,23 @@ def test_two_sessions_from_flags_talk_on_loopback(free_port: int) -> None:
 
         wait_until(delivered, timeout_s=10, what="a put from the connecting peer")
     assert got[0] == b"ping"
+
+
+def test_router_process_relays_between_clients(
+    processes: ProcessManager, open_session: Callable[..., zenoh.Session], free_port: int
+) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port}"
+    router = processes.python("-m", "common.transport", "--listen", endpoint, name="router")
+    router.wait_for_output("zenoh router up", timeout_s=20)
+    a = open_session(connect=[endpoint], mode="client")
+    b = open_session(connect=[endpoint], mode="client")
+    done = threading.Event()
+    a.declare_subscriber("slipgrip/t/r", lambda sample: done.set())
+
+    def delivered() -> bool:
+        b.put("slipgrip/t/r", b"via router")
+        return done.wait(0.05)
+
+    wait_until(delivered, timeout_s=10, what="a put relayed by the router")
+    assert router.stop(signal.SIGTERM) == 0
+    assert "zenoh router stopped" in router.output()
