@@ -456,9 +456,9 @@ def iter_messages(
             if isinstance(record, Channel):
                 channels[record.id] = record
             elif isinstance(record, Message):
-                channel = channels.get(record.channel_id)
-                if channel is not None and wanted(channel.topic):
-                    yield _recorded(channel, record)
+                known = channels.get(record.channel_id)
+                if known is not None and wanted(known.topic):
+                    yield _recorded(known, record)
     except (McapError, ValueError, struct.error, zstandard.ZstdError) as err:
         # CRCValidationError is a ValueError; a corrupt chunk fails zstd
         raise RecordingError(f"{path}: {err}") from err
