@@ -27,6 +27,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from functools import partial
+from typing import Any
 
 import can
 import numpy as np
@@ -40,6 +41,7 @@ from common.canbus import (
     netcanoem_ids,
     open_bus,
 )
+from common.config import load_rig_toml
 from common.errors import ConfigError, DeviceError, DeviceTimeoutError
 from common.messages import Wrench
 from common.runtime import Runtime
@@ -115,75 +117,69 @@ def _int_auto(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected an integer such as 0x7f, got {text!r}") from err
 
 
+# (setting, flag type, help); the default comes from ForceSettings, %(default)s in help.
+_FLAGS: tuple[tuple[str, Callable[[str], Any], str], ...] = (
+    ("base_id", _int_auto, "the board's base CAN ID, 0x00..0x7f (default 0x7f: IDs 0x7f0..0x7ff)"),
+    ("calibration", int, "active calibration index 0..15 (default %(default)s)"),
+    ("rate_hz", float, "poll rate (default %(default)s)"),
+    ("timeout_ms", float, "reply timeout of one poll (default %(default)s)"),
+    ("startup_timeout_ms", float, "reply timeout of each start-up request (default %(default)s)"),
+    ("tare_samples", int, "samples averaged for the tare; 0: no tare (default %(default)s)"),
+    ("fault_after", int, "consecutive missed polls that make a fault (default %(default)s)"),
+    (
+        "drive_node_id",
+        int,
+        "CANopen node ID of the drive on the same bus, checked for ID collisions; "
+        "0: none (default %(default)s)",
+    ),
+)
+_CAN_KEYS = ("can_interface", "can_channel", "can_bitrate")
+
+
 def add_force_args(parser: argparse.ArgumentParser) -> None:
-    """The force service's flags (CAN flags included)."""
+    """The force service's flags (CAN flags included). Each defaults to None, so
+    :func:`force_settings` can tell a flag from the rig.toml value under it."""
     add_can_args(parser)
-    d = ForceSettings.__dataclass_fields__
-    g = parser.add_argument_group("force sensor")
-    g.add_argument(
-        "--base-id",
-        type=_int_auto,
-        default=d["base_id"].default,
-        help="the board's base CAN ID, 0x00..0x7f (default 0x7f: IDs 0x7f0..0x7ff)",
-    )
-    g.add_argument(
-        "--calibration",
-        type=int,
-        default=d["calibration"].default,
-        help="active calibration index 0..15 (default %(default)s)",
-    )
-    g.add_argument(
-        "--rate-hz",
-        type=float,
-        default=d["rate_hz"].default,
-        help="poll rate (default %(default)s)",
-    )
-    g.add_argument(
-        "--timeout-ms",
-        type=float,
-        default=d["timeout_ms"].default,
-        help="reply timeout of one poll (default %(default)s)",
-    )
-    g.add_argument(
-        "--startup-timeout-ms",
-        type=float,
-        default=d["startup_timeout_ms"].default,
-        help="reply timeout of each start-up request (default %(default)s)",
-    )
-    g.add_argument(
-        "--tare-samples",
-        type=int,
-        default=d["tare_samples"].default,
-        help="samples averaged for the tare; 0: no tare (default %(default)s)",
-    )
-    g.add_argument(
-        "--fault-after",
-        type=int,
-        default=d["fault_after"].default,
-        help="consecutive missed polls that make a fault (default %(default)s)",
-    )
-    g.add_argument(
-        "--drive-node-id",
-        type=int,
-        default=d["drive_node_id"].default,
-        help="CANopen node ID of the drive on the same bus, checked for ID "
-        "collisions; 0: none (default %(default)s)",
-    )
+    group = parser.add_argument_group("force sensor (flags override rig.toml [force])")
+    for name, kind, text in _FLAGS:
+        default = ForceSettings.__dataclass_fields__[name].default
+        group.add_argument(
+            "--" + name.replace("_", "-"), type=kind, default=None, help=text % {"default": default}
+        )
 
 
-def force_settings(args: argparse.Namespace) -> ForceSettings:
-    """ForceSettings from parsed flags; raises ConfigError on a bad value."""
-    return ForceSettings(
-        can=CanSettings.from_args(args),
-        base_id=args.base_id,
-        calibration=args.calibration,
-        rate_hz=args.rate_hz,
-        timeout_ms=args.timeout_ms,
-        startup_timeout_ms=args.startup_timeout_ms,
-        tare_samples=args.tare_samples,
-        fault_after=args.fault_after,
-        drive_node_id=args.drive_node_id,
+def force_settings(args: argparse.Namespace, toml: dict[str, Any] | None = None) -> ForceSettings:
+    """ForceSettings from the defaults, then rig.toml ``[force]`` (``args.config``
+    or ``toml``), then the flags. ``[force]`` takes the settings' names
+    (``base_id = 0x7f``, ``rate_hz = 500.0``, ...) and ``can_interface``,
+    ``can_channel``, ``can_bitrate``. Raises ConfigError on a bad or unknown value."""
+    if toml is None:
+        path = getattr(args, "config", None)
+        toml = load_rig_toml(path) if path else {}
+    table_ = toml.get("force", {})
+    if not isinstance(table_, dict):
+        raise ConfigError("rig.toml [force] must be a table")
+    known = {name for name, _, _ in _FLAGS} | set(_CAN_KEYS)
+    unknown = sorted(set(table_) - known)
+    if unknown:
+        raise ConfigError(f"rig.toml [force]: unknown keys {unknown}; known: {sorted(known)}")
+    a = vars(args)
+    values: dict[str, Any] = {}
+    for name, kind, _ in _FLAGS:
+        flag = a.get(name)
+        if flag is not None:
+            values[name] = flag
+        elif name in table_:
+            try:
+                values[name] = int(table_[name]) if kind is not float else float(table_[name])
+            except (TypeError, ValueError) as err:
+                raise ConfigError(f"rig.toml [force] {name} = {table_[name]!r}: {err}") from err
+    can_settings = CanSettings(
+        interface=a.get("can_interface") or table_.get("can_interface"),
+        channel=a.get("can_channel") or table_.get("can_channel"),
+        bitrate=a.get("can_bitrate") or table_.get("can_bitrate"),
     )
+    return ForceSettings(can=can_settings, **values)
 
 
 @dataclass
