@@ -213,7 +213,7 @@ class RecordingWriter:
     ) -> None:
         if chunk_size_bytes <= 0:
             raise ValueError(f"chunk_size_bytes must be > 0, got {chunk_size_bytes}")
-        self.path = path if isinstance(path, (str, os.PathLike)) else getattr(path, "name", "")
+        self.path = path if isinstance(path, (str, os.PathLike)) else getattr(path, "name", "<stream>")
         self._own_stream = isinstance(path, (str, os.PathLike))
         try:
             self._stream: IO[bytes] = (

@@ -18,7 +18,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import IO, Any
 
 from services.recorder.mcapio import (
     DEFAULT_CHUNK_SIZE_BYTES,
@@ -209,7 +209,8 @@ class Recorder:
     anything is subscribed (RecordingError).
     """
 
-    def __init__(self, config: RecorderConfig) -> None:
+    def __init__(self, config: RecorderConfig, output: IO[bytes] | None = None) -> None:
+        """``output``: a binary stream to write instead of ``config.path`` (tests)."""
         self.config = config
         self.seq = SeqTracker()
         self.rejected = 0
@@ -217,7 +218,9 @@ class Recorder:
         self._rt: Any = None
         self._started_ns = time.time_ns()
         writer = RecordingWriter(
-            config.path, chunk_size_bytes=config.chunk_size_bytes, metadata=config.metadata
+            output if output is not None else config.path,
+            chunk_size_bytes=config.chunk_size_bytes,
+            metadata=config.metadata,
         )
         self._writer = WriterThread(
             writer,
@@ -228,6 +231,7 @@ class Recorder:
         self._writer.start()
         self._closed = False
         self._reported_dropped = 0
+        self._reported_gaps = 0
 
     def attach(self, rt: Any) -> None:
         """Subscribe to the key expression and start the periodic status check."""
@@ -268,7 +272,8 @@ class Recorder:
         if dropped != self._reported_dropped:
             self._reported_dropped = dropped
             self._rt.report_error(f"{dropped} messages dropped: writer backlog full")
-        elif self.seq.total_gaps:
+        elif self.seq.total_gaps != self._reported_gaps:
+            self._reported_gaps = self.seq.total_gaps
             self._rt.report_error(f"seq gaps: {self.gaps_text()}")
 
     def gaps_text(self) -> str:

@@ -191,3 +191,60 @@ def test_seq_tracker_counts_gaps_and_restarts():
     assert tracker.gaps == {"k": 3}  # 3, 4; then 2 after the restart
     assert tracker.restarts == {"k": 1}
     assert tracker.as_metadata()["messages/k"] == "8"
+
+
+class _StubRuntime:
+    """Just what Recorder.attach uses; call_soon runs at once."""
+
+    rig = "rig0"
+
+    def __init__(self) -> None:
+        self.errors: list[str] = []
+        self.stop_code: int | None = None
+
+    def subscribe_raw(self, key_expr, handler) -> None:
+        self.handler = handler
+
+    def queryable(self, key, handler) -> None:
+        self.stats = handler
+
+    def every(self, period_s, fn) -> None:
+        self.tick = fn
+
+    def call_soon(self, fn) -> None:
+        fn()
+
+    def report_error(self, text: str) -> None:
+        self.errors.append(text)
+
+    def request_stop(self, exit_code: int = 0) -> None:
+        self.stop_code = exit_code
+
+
+def test_recorder_stops_the_service_with_exit_1_on_a_write_error():
+    rt = _StubRuntime()
+    output = io.BufferedWriter(_FillsUp(room=30_000), buffer_size=1024)
+    recorder = Recorder(RecorderConfig(path="<stream>", key_expr="slipgrip/rig0/**",
+                                       chunk_age_s=0.05), output=output)
+    recorder.attach(rt)
+    for i in range(300):
+        rt.handler(WRENCH, m.encode(h.wrench(i, i)) + os.urandom(300), i)
+    wait_for(lambda: rt.stop_code is not None, 10, "the recorder to ask for a stop")
+    assert rt.stop_code == 1
+    assert "No space left" in rt.errors[0]
+    assert json.loads(rt.stats(None))["error"].endswith("No space left on device")
+    with pytest.raises(mcapio.RecordingError):
+        recorder.close()
+
+
+def test_recorder_reports_gaps_in_the_status_once_per_change(tmp_path):
+    rt = _StubRuntime()
+    recorder = Recorder(RecorderConfig(path=str(tmp_path / "g.mcap"), key_expr="slipgrip/rig0/**"))
+    recorder.attach(rt)
+    for seq in (0, 1, 4):
+        rt.handler(WRENCH, m.encode(h.wrench(seq, seq)), seq)
+    rt.tick()
+    rt.tick()
+    assert rt.errors == [f"seq gaps: {WRENCH} 2"]
+    recorder.close()
+    assert mcapio.read_metadata(tmp_path / "g.mcap")["recorder"][f"gaps/{WRENCH}"] == "2"
