@@ -14,7 +14,7 @@ import pytest
 import zenoh
 
 from common import keys
-from common.messages import Frame, Status, decode
+from common.messages import Frame, SimTruth, Status, decode, encode
 from common.render import render_contact
 from tests.conftest import ProcessManager, wait_until
 
@@ -244,3 +244,42 @@ def test_opencv_without_a_device_names_it_and_the_fix(
     assert node in out
     assert "--device" in out and "--source file" in out  # how to fix it
     assert "Traceback" not in out
+
+
+def test_sim_source_renders_published_truth(
+    processes: ProcessManager, collector: Collector, listen_endpoint: str, rig_name: str,
+    open_session: Callable[..., zenoh.Session],
+) -> None:
+    session = open_session(connect=[listen_endpoint])
+    publisher = session.declare_publisher(keys.full_key(rig_name, keys.SIM_TRUTH))
+    proc = processes.python(
+        *camera_args(
+            rig_name, listen_endpoint, "--source", "sim", "--width", "120", "--height", "90",
+            "--pixels-per-m", "2000", "--noise-std", "0", "--blur-px", "0",
+        ),
+        name="camera",
+    )
+    world = SimTruth(
+        phi=0.2, mu=0.8, grip_force_n=1.0, load_force_n=0.1, contact_radius_m=0.01,
+        displacement_m=0.0025, gross_slip=False, object_slip_m=0.0,
+    )
+    stop = threading.Event()
+
+    def feed() -> None:  # the simulator's side, at 50 Hz
+        while not stop.wait(0.02):
+            publisher.put(encode(world))
+
+    feeder = threading.Thread(target=feed, daemon=True)
+    feeder.start()
+    try:
+        wait_until(lambda: collector.frame_count() >= 5, 20.0, what="rendered frames")
+    finally:
+        stop.set()
+        feeder.join(2.0)
+    assert proc.stop(signal.SIGINT) == 0, proc.output()
+    frame = collector.frames[-1]
+    assert (frame.width, frame.height) == (120, 90)
+    ys, xs = np.nonzero(frame.image() > 110)
+    # radius 0.01 m * 2000 px/m = 20 px; disc 5 px below the dot at the image centre
+    assert (xs.max() - xs.min() + 1) / 2.0 == pytest.approx(20.0, abs=0.6)
+    assert (ys.min() + ys.max()) / 2.0 == pytest.approx(44.5 + 5.0, abs=0.6)
