@@ -279,6 +279,19 @@ class RecordingWriter:
         )
         self.message_count += 1
 
+    def write_message(self, key: str, msg: Any, log_time_ns: int | None = None) -> bytes:
+        """Encode a ``common.messages`` message and append it on ``key`` (a full key):
+        publish time and sequence from its ``stamp_ns`` and ``seq``, log time
+        ``log_time_ns`` (default: its ``stamp_ns``). Returns the payload written.
+        Raises MessageError for an invalid message, RecordingError on a write error."""
+        from common.messages import encode
+
+        payload = encode(msg)
+        stamp_ns = int(msg.stamp_ns)
+        self.write(key, payload, stamp_ns if log_time_ns is None else log_time_ns, stamp_ns,
+                   int(msg.seq))
+        return payload
+
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """A metadata record (string values only). Raises RecordingError."""
         clean = {str(k): str(v) for k, v in data.items()}

@@ -137,3 +137,13 @@ def test_not_mcap_is_a_clear_error(tmp_path):
     path.write_bytes(b"hello, not mcap at all")
     with pytest.raises(mcapio.RecordingError):
         list(mcapio.iter_messages(path))
+
+
+def test_write_message_takes_seq_and_stamp_from_the_message(tmp_path):
+    path = tmp_path / "w.mcap"
+    with mcapio.RecordingWriter(path) as writer:
+        payload = writer.write_message(WRENCH_KEY, h.wrench(7, h.T0_NS + 3))
+        writer.write_message(WRENCH_KEY, h.wrench(8, h.T0_NS + 4), log_time_ns=h.T0_NS + 99)
+    first, second = mcapio.iter_messages(path)
+    assert first == (WRENCH_KEY, payload, h.T0_NS + 3, h.T0_NS + 3, 7)
+    assert (second.log_time_ns, second.publish_time_ns, second.seq) == (h.T0_NS + 99, h.T0_NS + 4, 8)
