@@ -198,6 +198,47 @@ def test_recorder_load(tmp_path):
         assert check.message_counts.get(key, 0) == counts[key], key
 
 
+@pytest.mark.bench
+def test_recorder_sigkill_under_load(tmp_path):
+    """Kill the recorder mid-load; print how much recent data the file lacks."""
+    from services.recorder import mcapio
+
+    port = _free_port()
+    path = tmp_path / "killed.mcap"
+    recorder = subprocess.Popen(
+        [sys.executable, "-m", "services.recorder", "-o", str(path),
+         "--listen", f"tcp/127.0.0.1:{port}", "--log-level", "WARNING"],
+        cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    publisher = subprocess.Popen(
+        [sys.executable, str(Path(__file__)), "publish", str(port), "8"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        _wait(lambda: path.exists() and path.stat().st_size > 10_000, 60, "the first chunk")
+        time.sleep(4.0)  # the load runs: this is the experiment, not a wait for the other side
+        kill_ns = time.time_ns()
+        recorder.send_signal(signal.SIGKILL)
+        recorder.wait(timeout=30)
+        publisher.communicate(timeout=60)
+    finally:
+        for proc in (publisher, recorder):
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    msgs = list(mcapio.iter_messages(path))
+    newest_ns = max(msg.log_time_ns for msg in msgs)
+    per_key: dict[str, list[int]] = {}
+    for msg in msgs:
+        per_key.setdefault(msg.key, []).append(msg.seq)
+    print()
+    print(f"SIGKILL under load: {len(msgs)} messages readable, newest "
+          f"{(kill_ns - newest_ns) / 1e6:.0f} ms before the kill (chunk age bound 500 ms)")
+    for key, seqs in sorted(per_key.items()):
+        print(f"  {key}: {len(seqs)} messages, seq 0..{max(seqs)}")
+        assert sorted(seqs) == list(range(len(seqs))), key
+
+
 def _make_replay_recording(path: Path, seconds: float) -> None:
     import numpy as np
 
