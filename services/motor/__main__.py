@@ -58,6 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.log_level != "DEBUG":  # canopen logs every SDO transfer at INFO
+        logging.getLogger("canopen").setLevel(logging.WARNING)
     try:
         config = MasterConfig(
             node_id=args.node_id, rate_hz=args.rate_hz, max_current_a=args.max_current_a,

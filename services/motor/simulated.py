@@ -43,6 +43,7 @@ from dataclasses import dataclass
 from types import FrameType
 from typing import Any
 
+import can
 import canopen
 from canopen.objectdictionary import ODVariable
 
@@ -53,7 +54,7 @@ logger = logging.getLogger(__name__)
 
 NMT_RESET_NODE = 129
 NMT_RESET_COMMUNICATION = 130
-NMT_OPERATIONAL = 5
+NMT_STATE_CODES = {"INITIALISING": 0, "STOPPED": 4, "OPERATIONAL": 5, "PRE-OPERATIONAL": 127}
 
 
 @dataclass(frozen=True)
@@ -122,7 +123,13 @@ class SimulatedEpos4:
         self._set_motor_defaults(od)
         self.node = canopen.LocalNode(self.config.node_id, od)
         self.node.add_read_callback(self._on_read)
+        # The heartbeat is ours (a thread sending frames), not canopen's NmtSlave's:
+        # that one needs the bus's send_periodic, which python-can-remote lacks.
+        self.node._write_callbacks.remove(self.node.nmt.on_write)
         self.node.add_write_callback(self._on_write)
+        self._heartbeat_period_s = 0.0
+        self._heartbeat_wake = threading.Event()
+        self._heartbeat_thread: threading.Thread | None = None
         self._tau_s = self.config.current_time_constant_s
         self._state = obj.State.NOT_READY_TO_SWITCH_ON
         self._controlword = 0
@@ -165,6 +172,10 @@ class SimulatedEpos4:
             self._network.subscribe(self._sync_cob_id(), self._on_sync)
             self._started = True
             self._boot()
+        self._heartbeat_thread = threading.Thread(
+            target=self._heartbeat, name=f"epos4-sim-{self.config.node_id}-heartbeat",
+            daemon=True)
+        self._heartbeat_thread.start()
 
     def stop(self) -> None:
         """Take the drive off the bus (heartbeat stopped, no more replies)."""
@@ -172,13 +183,16 @@ class SimulatedEpos4:
             if not self._started:
                 return
             self._started = False
-            self.node.nmt.stop_heartbeat()
+            self._heartbeat_wake.set()
             for cob_id in list(self._subscribed):
                 self._unsubscribe(cob_id)
             self._network.unsubscribe(0x000, self._on_nmt)
             self._network.unsubscribe(self._sync_cob_id(), self._on_sync)
             self.node.remove_network()
             del self._network.nodes[self.config.node_id]
+        if self._heartbeat_thread is not None:
+            self._heartbeat_thread.join(timeout=2.0)
+            self._heartbeat_thread = None
 
     def __enter__(self) -> SimulatedEpos4:
         self.start()
@@ -194,8 +208,28 @@ class SimulatedEpos4:
         self.node.nmt.send_command(0x80)  # pre-operational; starts the heartbeat
         self._set_state(obj.State.SWITCH_ON_DISABLED)  # self-test passed
 
+    def _heartbeat(self) -> None:
+        while True:
+            with self._lock:
+                if not self._started:
+                    return
+                period_s = self._heartbeat_period_s
+                if period_s > 0:
+                    state = NMT_STATE_CODES.get(self.node.nmt.state, 0)
+                    try:
+                        self._network.send_message(0x700 + self.config.node_id, bytes([state]))
+                    except (can.CanError, RuntimeError) as err:
+                        logger.warning("drive %d: heartbeat not sent: %s", self.node.id, err)
+            self._heartbeat_wake.wait(period_s if period_s > 0 else None)
+            self._heartbeat_wake.clear()
+
+    def _set_heartbeat(self, period_ms: int) -> None:
+        self._heartbeat_period_s = period_ms / 1000.0
+        self._heartbeat_wake.set()
+
     def _reset_application(self) -> None:
         self.node.data_store.clear()
+        self._set_heartbeat(0)
         self._state = obj.State.NOT_READY_TO_SWITCH_ON
         self._controlword = 0
         self._error_code = 0
@@ -472,6 +506,8 @@ class SimulatedEpos4:
             elif obj.RPDO_COMM <= index < obj.RPDO_MAP + obj.PDO_COUNT or \
                     obj.TPDO_COMM <= index < obj.TPDO_MAP + obj.PDO_COUNT:
                 self._reconfigure_pdos(override)
+            elif index == obj.PRODUCER_HEARTBEAT_TIME:
+                self._set_heartbeat(int(od.decode_raw(data)))
             elif index == obj.COB_ID_SYNC:
                 self._network.unsubscribe(self._sync_cob_id(), self._on_sync)
                 self._network.subscribe(int(od.decode_raw(data)) & 0x7FF, self._on_sync)
@@ -613,6 +649,7 @@ class SimulatedEpos4:
                 for index in list(self.node.data_store):
                     if 0x1000 <= index <= 0x1FFF:
                         del self.node.data_store[index]
+                self._set_heartbeat(0)
                 self._reconfigure_pdos()
                 self.node.nmt.send_command(NMT_RESET_NODE)
                 self.node.nmt.send_command(0x80)
@@ -636,8 +673,6 @@ def _open_network(args: argparse.Namespace) -> canopen.Network:
     try:
         from common.canbus import open_bus
     except ImportError:
-        import can
-
         bus = can.Bus(interface=args.can_interface, channel=args.can_channel,
                       bitrate=args.can_bitrate)
     else:
@@ -663,6 +698,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(),
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if args.log_level.upper() != "DEBUG":
+        logging.getLogger("canopen").setLevel(logging.WARNING)
     try:
         config = SimulatedDriveConfig(
             node_id=args.node_id,
