@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Iterator
 
@@ -9,6 +10,7 @@ import can
 import numpy as np
 import pytest
 
+from common.canbus import CanSettings, open_bus
 from common.errors import DeviceFaultError, DeviceTimeoutError
 from services.force import netcanoem as table
 from services.force import protocol
@@ -225,3 +227,23 @@ def test_realtime_stamp_checks_the_clock() -> None:
     assert realtime_stamp_ns(0.0, now_ns) is None
     assert realtime_stamp_ns(time.monotonic(), now_ns) is None  # boot-relative clock
     assert realtime_stamp_ns(now_ns / 1e9 + 10.0, now_ns) is None
+
+
+HARDWARE = os.environ.get("SLIPGRIP_FT_CAN")  # e.g. "socketcan:can0" or "pcan:PCAN_USBBUS1"
+
+
+@pytest.mark.skipif(
+    not HARDWARE, reason="no real F/T board: set SLIPGRIP_FT_CAN=interface:channel to run"
+)
+def test_real_board_connects_and_reads() -> None:
+    """The same driver against a real Net CAN OEM board (base ID from SLIPGRIP_FT_BASE_ID)."""
+    assert HARDWARE is not None
+    interface, _, channel = HARDWARE.partition(":")
+    base_id = int(os.environ.get("SLIPGRIP_FT_BASE_ID", hex(table.DEFAULT_BASE_ID)), 0)
+    with open_bus(CanSettings(interface, channel)) as bus:
+        sensor = NetCanOemSensor(bus, base_id, timeout_s=0.05)
+        info = sensor.connect()
+        assert info.serial
+        sample = sensor.read_gauges()
+        assert len(sample.gauges) == 6
+        assert abs(sample.stamp_ns - time.time_ns()) < 1e9
