@@ -27,6 +27,11 @@ logger = logging.getLogger("services.camera")
 
 # flag dest -> config field, where they differ
 _FIELD_OF_FLAG = {"no_driver_stamp": "driver_stamp"}
+# flags that belong to one source or another (warned about when given to the wrong one)
+_SOURCE_FLAGS = {
+    "width", "height", "device", "latency_ms", "no_driver_stamp", "fourcc", "open_timeout_s",
+    "path", "loop", "pixels_per_m", "noise_std", "blur_px", "seed", "truth_timeout_s",
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -96,13 +101,17 @@ def config_from_args(args: argparse.Namespace) -> CameraConfig:
     source = args.source or table.get("source", "opencv")
     cls = config_class(str(source))
     flags = {_FIELD_OF_FLAG.get(k, k): v for k, v in vars(args).items() if v is not None}
+    names = {f.name for f in dataclasses.fields(cls)}
+    for dest in sorted(_SOURCE_FLAGS & set(vars(args))):
+        if getattr(args, dest) is not None and _FIELD_OF_FLAG.get(dest, dest) not in names:
+            logger.warning("--%s does not apply to --source %s; ignored", dest.replace("_", "-"), source)
     values: dict[str, Any] = {}
     for f in dataclasses.fields(cls):
         if f.name in flags:
             values[f.name] = flags[f.name]
         elif f.name in table:
             values[f.name] = table[f.name]
-    if "pixels_per_m" in {f.name for f in dataclasses.fields(cls)}:
+    if "pixels_per_m" in names:
         # the one camera setting the estimator shares: merged by common.config
         values["pixels_per_m"] = rig_settings(args).vision.pixels_per_m
     if source == "file":

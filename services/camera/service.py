@@ -38,7 +38,7 @@ from common.messages import Frame
 from .camera import Camera, CameraConfig, EndOfStream, FrameNotReady, make_camera
 
 if TYPE_CHECKING:
-    from common.runtime import Runtime
+    from common.runtime import Runtime, Timer
 
 logger = logging.getLogger(__name__)
 
@@ -75,6 +75,7 @@ class CameraService:
         self._stop = threading.Event()
         self._closed = False
         self._reader: threading.Thread | None = None
+        self._timer: Timer | None = None
         self._next_due_ns = 0
         self._last_frame_mono = time.monotonic()
         self._stalled = False
@@ -99,9 +100,9 @@ class CameraService:
                 target=self._read_loop, name="camera-reader", daemon=True
             )
             self._reader.start()
-            rt.every(WATCHDOG_PERIOD_S, self._watchdog)
+            self._timer = rt.every(WATCHDOG_PERIOD_S, self._watchdog)
         else:
-            rt.every(self.period_s, self._tick)
+            self._timer = rt.every(self.period_s, self._tick)
 
     def close(self) -> None:
         """Stop reading and release the camera. Safe to call twice."""
@@ -166,6 +167,7 @@ class CameraService:
     def _end(self, text: str) -> None:
         assert self._rt is not None
         self.ended = True
+        self._cancel_timer()
         logger.info("camera: %s; stopping", text)
         self._rt.request_stop()
 
@@ -174,9 +176,15 @@ class CameraService:
             return
         assert self._rt is not None
         self.fault = text
+        self._cancel_timer()
         logger.error("camera fault, publishing stopped: %s", text)
         self._rt.report_error(text)
         self._stop.set()
+
+    def _cancel_timer(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
 
     def _not_ready(self, text: str) -> None:
         assert self._rt is not None

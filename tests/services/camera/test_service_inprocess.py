@@ -240,3 +240,10 @@ def test_stalled_device_is_reported_while_the_read_hangs(monkeypatch: pytest.Mon
         service._reader.join(5.0)
         bus.run_for(0.1)
         assert service.fault == "stuck camera gave up"
+
+
+def test_a_flag_of_another_source_is_warned_about(caplog: pytest.LogCaptureFixture, tmp_path: Path) -> None:
+    config = config_from_args(parse("--source", "file", "--path", str(tmp_path), "--device", "1", "--loop"))
+    assert isinstance(config, FileCameraConfig) and config.loop
+    assert "--device does not apply to --source file" in caplog.text
+    assert "--loop" not in caplog.text
