@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import io
 import json
 import os
 import signal
+import struct
 import time
 
 import pytest
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader
 
 from common import messages as m
 from services.recorder import mcapio
@@ -115,6 +119,14 @@ def test_sigkill_keeps_every_chunk_older_than_the_age_bound(procs, session_to, t
     assert seqs == list(range(len(seqs)))  # whatever else survived is a clean prefix
     meta = mcapio.read_metadata(path)
     assert meta["slipgrip"]["keys"] == "slipgrip/rig0/**"
+    # the mcap library's own stream reader gets the same messages, then meets the cut
+    plain: list[int] = []
+    with open(path, "rb") as f, contextlib.suppress(McapError, struct.error):
+        reader = NonSeekingReader(f, validate_crcs=True)
+        for _, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.topic == WRENCH:
+                plain.append(message.sequence)
+    assert plain == seqs
 
 
 def test_unwritable_path_exits_non_zero(procs, tmp_path):
