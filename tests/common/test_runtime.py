@@ -15,7 +15,7 @@ import zenoh
 from common import keys
 from common.errors import DeviceError, DeviceTimeoutError
 from common.messages import Status, Wrench, decode, encode
-from common.runtime import STOP_TIMEOUT_S, ZenohRuntime, query
+from common.runtime import STOP_TIMEOUT_S, ZenohRuntime, query, run_service
 from common.transport import add_common_args
 from tests.conftest import ProcessManager, ServiceProcess, loopback_config, wait_until
 
@@ -242,3 +242,28 @@ def test_queryable_round_trip(
     assert query(zenoh_session, "tiny/stop", rig=rig_name) == b"stopping"
     assert proc.wait(10) == 3
     assert "tiny closed" in proc.output()
+
+
+class _Broken:
+    name = "broken"
+
+    def __init__(self) -> None:
+        self.closed = False
+
+    def attach(self, rt: object) -> None:
+        raise RuntimeError("no device")
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def _flags(*argv: str) -> argparse.Namespace:
+    return add_common_args(argparse.ArgumentParser()).parse_args(list(argv))
+
+
+def test_run_service_exit_codes() -> None:
+    broken = _Broken()
+    assert run_service(broken, _flags("--rig", "rigbroken")) == 1  # attach raised
+    assert broken.closed  # close() is called all the same: the device is left safe
+    assert run_service(_Broken(), _flags("--mode", "client")) == 2  # client without --connect
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
