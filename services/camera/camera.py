@@ -42,7 +42,14 @@ class EndOfStream(SlipgripError):
 class FrameNotReady(SlipgripError):
     """Raised by ``read()`` when there is nothing to capture yet and that is not a
     device failure (the simulated camera before its first ``sim/truth``). The
-    service skips the tick; the message says what it waits for."""
+    service skips the tick; the message says what it waits for.
+
+    ``routine``: an expected skip (the world has not changed since the last
+    frame), logged at DEBUG only and never reported in the status."""
+
+    def __init__(self, text: str, routine: bool = False) -> None:
+        super().__init__(text)
+        self.routine = routine
 
 
 @dataclass(kw_only=True)

@@ -132,7 +132,10 @@ class CameraService:
         except EndOfStream as end:
             self._end(str(end))
         except FrameNotReady as wait:
-            self._not_ready(str(wait))
+            if wait.routine:
+                logger.debug("camera: tick skipped: %s", wait)
+            else:
+                self._not_ready(str(wait))
         except DeviceError as err:
             self._fail(str(err))
         else:

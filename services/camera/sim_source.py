@@ -1,8 +1,12 @@
 """The simulated camera: contact images rendered from the simulated rig's ``sim/truth``.
 
-The world the camera looks at is the latest ``SimTruth``; each ``read()`` renders
-it with ``common.render.render_contact`` at the camera's scale, with fresh noise,
-as a real camera would capture a still scene again. Following PHYSICS-NOTES
+The world the camera looks at is the latest ``SimTruth``; ``read()`` renders it
+with ``common.render.render_contact`` at the camera's scale, with fresh noise,
+and stamps the frame with the truth's ``stamp_ns`` (the instant the picture
+shows; the arrival time for an unstamped truth). A truth is pictured once: a
+tick with no newer truth than the last frame's is skipped (``FrameNotReady``,
+routine), so with a truth slower than ``fps`` the frame rate is the truth's.
+Following PHYSICS-NOTES
 ("the simulator renders the paper's premise"): the dot is stuck to the plate
 while the contact sticks, and the contact disc is offset from it by the
 displacement delta along the load; after gross slip the whole finger, dot and
@@ -102,6 +106,7 @@ class SimCamera(Camera):
         self._rng = np.random.default_rng(config.seed)
         self._truth: Any = None
         self._truth_ns = 0  # when the latest truth arrived, on clock_ns
+        self._last_stamp_ns = 0  # of the last frame handed out
         self.truths_received = 0
 
     @property
@@ -142,12 +147,22 @@ class SimCamera(Camera):
             raise FrameNotReady(
                 f"last {keys.SIM_TRUTH} is {age_s:.3g} s old (> {self.config.truth_timeout_s:g} s)"
             )
+        # The image shows the world as it was at the truth's stamp: that is its
+        # capture time. Stamping it "now" instead would pair it with a wrench up
+        # to one truth period newer, and the inversion amplifies such a mismatch
+        # (a 2 ms lag on a 7 N/s load ramp moved phi by 0.1 near phi = 0.15).
+        stamp_ns = int(self._truth.stamp_ns) or self._truth_ns  # unstamped: its arrival
+        if stamp_ns <= self._last_stamp_ns:
+            # the world has not moved on since the last frame (truth slower than
+            # fps): a second picture of the same instant would be a repeated frame
+            raise FrameNotReady(f"no new {keys.SIM_TRUTH} since the last frame", routine=True)
         try:
             image = render_truth(self._truth, self.config, self._rng)
         except ValueError as err:
             # a bad truth is the simulator's fault, not the camera's: skip, do not die
             raise FrameNotReady(f"cannot render {keys.SIM_TRUTH}: {err}") from err
-        return image, now_ns
+        self._last_stamp_ns = stamp_ns
+        return image, stamp_ns
 
     def close(self) -> None:
         self._connected = False

@@ -15,9 +15,16 @@ from common import keys
 from common.errors import ConfigError, DeviceError
 from common.inprocess import InProcessBus
 from common.messages import Frame, SimTruth
+from common.runtime import Runtime, Timer
 from services.camera import service as service_module
 from services.camera.__main__ import build_parser, config_from_args
-from services.camera.camera import Camera, CameraConfig, FileCameraConfig, SimCameraConfig
+from services.camera.camera import (
+    Camera,
+    CameraConfig,
+    FileCameraConfig,
+    FrameNotReady,
+    SimCameraConfig,
+)
 from services.camera.service import CameraService
 from services.camera.sim_source import SimCamera
 from tests.conftest import wait_until
@@ -45,6 +52,7 @@ def test_file_source_is_paced_on_deadlines_and_ends(tmp_path: Path) -> None:
 
 
 def truth(**overrides: float) -> SimTruth:
+    """A SimTruth of a gripped, tangentially loaded finger (unstamped unless given)."""
     values = dict(
         phi=0.3, mu=0.8, grip_force_n=1.0, load_force_n=0.2, contact_radius_m=0.006,
         displacement_m=0.002, gross_slip=False, object_slip_m=0.0,
@@ -59,6 +67,11 @@ def bright_box(image: np.ndarray) -> tuple[float, float, float]:
     return (xs.min() + xs.max()) / 2.0, (ys.min() + ys.max()) / 2.0, (xs.max() - xs.min() + 1) / 2.0
 
 
+def feed_truth(sim: Runtime, period_s: float, **overrides: float) -> Timer:
+    """Publish a SimTruth stamped with the simulated clock every ``period_s``."""
+    return sim.every(period_s, lambda: sim.publish(keys.SIM_TRUTH, truth(stamp_ns=sim.now_ns(), **overrides)))
+
+
 def test_sim_renders_truth_with_the_disc_offset_along_the_load() -> None:
     config = SimCameraConfig(fps=30.0, noise_std=0.0, blur_px=0.0, pixels_per_m=3500.0)
     with InProcessBus(status_period_s=None) as bus:
@@ -67,10 +80,14 @@ def test_sim_renders_truth_with_the_disc_offset_along_the_load() -> None:
         sim = bus.runtime("sim")
         bus.run_for(0.5)
         assert frames == []  # no world yet: no frame
-        sim.every(0.01, lambda: sim.publish(keys.SIM_TRUTH, truth()))
+        start_ns = bus.now_ns
+        feed_truth(sim, 0.01)
         bus.run_for(1.0)
     assert 28 <= len(frames) <= 31
     assert [f.seq for f in frames] == list(range(len(frames)))
+    # stamped with the instant each picture shows: a truth's stamp, 10 ms grid
+    assert all((f.stamp_ns - start_ns) % 10_000_000 == 0 for f in frames)
+    assert (np.diff([f.stamp_ns for f in frames]) > 0).all()
     image = frames[-1].image()
     assert image.shape == (240, 320)
     cx, cy, half_width = bright_box(image)
@@ -81,14 +98,27 @@ def test_sim_renders_truth_with_the_disc_offset_along_the_load() -> None:
     assert image[119, 159] < 60 and image[120, 160] < 60  # the dark dot at the centre
 
 
+def test_sim_pictures_each_truth_once() -> None:
+    with InProcessBus(status_period_s=None) as bus:
+        frames = collect_frames(bus)
+        rt = bus.add(CameraService(SimCameraConfig(fps=30.0)))
+        feed_truth(bus.runtime("sim"), 0.1)  # the world moves on at 10 Hz only
+        bus.run_for(2.05)
+    stamps = [f.stamp_ns for f in frames]
+    assert 19 <= len(frames) <= 21
+    assert len(set(stamps)) == len(stamps)  # no second picture of the same instant
+    assert rt.last_error is None  # an expected skip is not an error
+
+
 def test_sim_follows_the_load_direction_and_object_slip() -> None:
     config = SimCameraConfig(noise_std=0.0, blur_px=0.0)
-    camera = SimCamera(config, clock_ns=lambda: 0)
+    camera = SimCamera(config, clock_ns=lambda: 7)
     camera.connect()
-    world = truth(displacement_m=0.001, object_slip_m=0.004)
+    world = truth(displacement_m=0.001, object_slip_m=0.004)  # unstamped
     world.load_direction = (-1.0, 0.0)  # type: ignore[attr-defined]  # a field the contract may add
     camera.on_truth(world)
-    image, _ = camera.read()
+    image, stamp_ns = camera.read()
+    assert stamp_ns == 7  # an unstamped truth: its arrival time
     cx, cy, _ = bright_box(image)
     # dot slid 14 px left with the object, the disc a further 3.5 px left of it
     assert cx == pytest.approx(159.5 - 14.0 - 3.5, abs=0.6)
@@ -97,10 +127,14 @@ def test_sim_follows_the_load_direction_and_object_slip() -> None:
 
 def test_sim_noise_is_fresh_per_frame_and_seeded() -> None:
     def two_frames(seed: int) -> tuple[np.ndarray, np.ndarray]:
-        camera = SimCamera(SimCameraConfig(seed=seed, noise_std=3.0), clock_ns=lambda: 0)
+        camera = SimCamera(SimCameraConfig(seed=seed, noise_std=3.0), clock_ns=lambda: 10)
         camera.connect()
-        camera.on_truth(truth())
-        return camera.read()[0], camera.read()[0]
+        camera.on_truth(truth(stamp_ns=1))
+        first = camera.read()[0]
+        with pytest.raises(FrameNotReady):
+            camera.read()  # the same instant again
+        camera.on_truth(truth(stamp_ns=2))  # the same world, a later instant
+        return first, camera.read()[0]
 
     a1, a2 = two_frames(1)
     b1, _ = two_frames(1)
@@ -114,12 +148,13 @@ def test_sim_stops_on_stale_truth_and_says_why() -> None:
         frames = collect_frames(bus)
         rt = bus.add(CameraService(SimCameraConfig(fps=20.0, truth_timeout_s=0.5)))
         sim = bus.runtime("sim")
-        sim.publish(keys.SIM_TRUTH, truth())
-        bus.run_for(2.5)
-        # frames for the 0.5 s the truth was fresh, then none
-        assert 9 <= len(frames) <= 11
+        feeder = feed_truth(sim, 0.01)
+        bus.run_for(0.5)
+        feeder.cancel()  # the simulator stops
+        bus.run_for(2.0)
+        assert 9 <= len(frames) <= 11  # the frames of the 0.5 s it ran, then none
         assert rt.last_error is not None and "sim/truth" in rt.last_error
-        sim.publish(keys.SIM_TRUTH, truth())  # the world comes back: so do the frames
+        feed_truth(sim, 0.01)  # the world comes back: so do the frames
         bus.run_for(0.3)
     assert len(frames) >= 14
     assert [f.seq for f in frames] == list(range(len(frames)))
