@@ -8,7 +8,15 @@
   and load. With one sample of delay it is stable for k_d phi_d < 2, with two
   for k_d phi_d < 1 (physics notes).
 
-Both are bounded by force limits and a rate limit. Pure: no clocks, no I/O; the
+- ``feedforward``: once phi is estimated, mu_hat = f_l / (phi f_n) is known
+  too (f_n the measured normal force); it is filtered in the log domain,
+  a phi^2-weighted mean with forgetting factor 1 - k_d phi_d (FrictionEstimator), and the grip
+  follows the load at the force rate, f_g = f_l / (mu_hat phi_d), never below
+  the start-up grip. The filter is the normalised law in disguise (the same
+  loop gain k_d phi_d), while a load change is met within one force sample
+  instead of many camera frames.
+
+All are bounded by force limits and a rate limit. Pure: no clocks, no I/O; the
 caller passes the time step.
 """
 
@@ -20,8 +28,8 @@ from typing import Literal
 
 from common.errors import ConfigError
 
-LawName = Literal["paper", "normalized"]
-LAWS: tuple[LawName, ...] = ("paper", "normalized")
+LawName = Literal["paper", "normalized", "feedforward"]
+LAWS: tuple[LawName, ...] = ("paper", "normalized", "feedforward")
 
 
 @dataclass(frozen=True)
@@ -32,8 +40,9 @@ class ControlSettings:
     phi_target: float = 0.2
     gain: float = 0.3  # k_d: newtons per unit phi for ``paper``, 1/unit phi for ``normalized``
     min_grip_force_n: float = 0.2
-    max_grip_force_n: float = 30.0
-    max_rate_n_per_s: float = 100.0
+    max_grip_force_n: float = 60.0
+    max_rate_n_per_s: float = 200.0
+    max_release_rate_n_per_s: float = 50.0  # grip is let go of more slowly than it is taken
 
     def __post_init__(self) -> None:
         if self.law not in LAWS:
@@ -49,6 +58,10 @@ class ControlSettings:
             )
         if not self.max_rate_n_per_s > 0:
             raise ConfigError(f"max_rate_n_per_s = {self.max_rate_n_per_s!r}: must be > 0")
+        if not self.max_release_rate_n_per_s > 0:
+            raise ConfigError(
+                f"max_release_rate_n_per_s = {self.max_release_rate_n_per_s!r}: must be > 0"
+            )
 
 
 def paper_step(grip_force_n: float, phi: float, phi_target: float, gain_n: float) -> float:
@@ -64,21 +77,72 @@ def normalized_step(grip_force_n: float, phi: float, phi_target: float, gain: fl
 def limit_grip_force(
     proposed_n: float, previous_n: float, dt_s: float, settings: ControlSettings
 ) -> float:
-    """Clamp a proposed grip force to the rate limit over ``dt_s`` and the force range."""
-    max_step = settings.max_rate_n_per_s * max(dt_s, 0.0)
-    stepped = min(max(proposed_n, previous_n - max_step), previous_n + max_step)
+    """Clamp a proposed grip force to the rate limits over ``dt_s`` (rising and
+    releasing) and to the force range."""
+    dt = max(dt_s, 0.0)
+    rise, release = settings.max_rate_n_per_s * dt, settings.max_release_rate_n_per_s * dt
+    stepped = min(max(proposed_n, previous_n - release), previous_n + rise)
     return min(max(stepped, settings.min_grip_force_n), settings.max_grip_force_n)
 
 
 def grip_step(
     grip_force_n: float, phi: float, dt_s: float, settings: ControlSettings
 ) -> float:
-    """The next grip force from the current one and a valid phi, limits applied."""
+    """The next grip force from the current one and a valid phi, limits applied
+    (feedback laws; ``feedforward`` is driven by the load, see the module docstring)."""
     if settings.law == "paper":
         proposed = paper_step(grip_force_n, phi, settings.phi_target, settings.gain)
     else:
         proposed = normalized_step(grip_force_n, phi, settings.phi_target, settings.gain)
     return limit_grip_force(proposed, grip_force_n, dt_s, settings)
+
+
+class FrictionEstimator:
+    """mu_hat from a stream of measurements mu = f_l / (phi f_n), in the log domain.
+
+    The error of log(mu) is about sigma_phi / phi, so a measurement weighs phi^2
+    (inverse variance): the ill-conditioned ones at small phi barely count. Past
+    weights decay by ``1 - beta`` per update, so in the steady state mu_hat moves
+    by a fraction beta of each new error (beta = k_d phi_d, the loop gain of the
+    normalised law) and still follows a friction that changes.
+
+    A ``prior`` (a safe lower bound on mu) counts as one measurement at
+    ``prior_phi``, so no single early, ill-conditioned measurement can swing the
+    estimate; it decays like any other.
+    """
+
+    def __init__(self, beta: float, prior: float | None = None, prior_phi: float = 0.1) -> None:
+        if not 0 < beta <= 1:
+            raise ConfigError(f"friction filter weight {beta!r}: must be in (0, 1] (k_d phi_d)")
+        if prior is not None and not prior > 0:
+            raise ConfigError(f"mu prior {prior!r}: must be > 0")
+        self.beta = beta
+        self.measurements = 0
+        self._log_mu: float | None = None if prior is None else math.log(prior)
+        self._weight = 0.0 if prior is None else prior_phi**2
+
+    @property
+    def mu_hat(self) -> float | None:
+        return None if self._log_mu is None else math.exp(self._log_mu)
+
+    def update(self, mu_measured: float, phi: float) -> float:
+        """Fold one measurement in; returns the new mu_hat. Raises ValueError for mu <= 0."""
+        if not (mu_measured > 0 and math.isfinite(mu_measured) and phi > 0):
+            raise ValueError(f"mu_measured = {mu_measured!r}, phi = {phi!r}: need both > 0")
+        self.measurements += 1
+        w = phi * phi
+        self._weight = (1.0 - self.beta) * self._weight + w
+        x = math.log(mu_measured)
+        if self._log_mu is None:
+            self._log_mu = x
+        else:
+            self._log_mu += (w / self._weight) * (x - self._log_mu)
+        return math.exp(self._log_mu)
+
+
+def feedforward_grip_n(tangential_force_n: float, mu_hat: float, phi_target: float) -> float:
+    """The grip that puts phi at its target for this load: f_l / (mu_hat phi_d), N."""
+    return max(tangential_force_n, 0.0) / (mu_hat * phi_target)
 
 
 def friction_estimate(tangential_force_n: float, phi: float, grip_force_n: float) -> float | None:

@@ -16,12 +16,13 @@ from common.errors import ConfigError
 class Transmission:
     """DC motor, gearhead and pinion driving the slider.
 
-    Defaults: a Maxon RE 25 class motor (k_t 23.2 mN*m/A) on a 19:1 gearhead,
-    a 6 mm pinion, 70 % efficiency: about 51 N per ampere.
+    Defaults: a motor with k_t 36.9 mN*m/A (the simulated EPOS4's motor data,
+    services/motor/objects.py) on a 12:1 gearhead, a 6 mm pinion, 70 %
+    efficiency: about 52 N per ampere.
     """
 
-    torque_constant_nm_per_a: float = 0.0232
-    gear_ratio: float = 19.0
+    torque_constant_nm_per_a: float = 0.0369
+    gear_ratio: float = 12.0
     pinion_radius_m: float = 0.006
     efficiency: float = 0.7
 

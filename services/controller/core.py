@@ -11,7 +11,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from common.control import ControlSettings, friction_estimate, grip_step
+from common.control import (
+    ControlSettings,
+    FrictionEstimator,
+    feedforward_grip_n,
+    friction_estimate,
+    grip_step,
+    limit_grip_force,
+)
 from common.errors import ConfigError
 from common.transmission import Transmission
 
@@ -27,6 +34,10 @@ class Decision:
     mu_hat: float | None
 
 
+#: below this phi the friction estimate f_l / (phi f_n) is too ill-conditioned to use
+MIN_PHI_FOR_FRICTION = 0.05
+
+
 class GripController:
     """Steps the grip law on valid, fresh estimates and holds otherwise."""
 
@@ -38,6 +49,7 @@ class GripController:
         initial_grip_force_n: float = 1.0,
         max_current_a: float = 1.0,
         stale_after_ns: int = 100_000_000,
+        mu_prior: float | None = 0.3,
     ) -> None:
         if not settings.min_grip_force_n <= initial_grip_force_n <= settings.max_grip_force_n:
             raise ConfigError(
@@ -48,7 +60,14 @@ class GripController:
             raise ConfigError(f"max_current_a = {max_current_a!r}: must be > 0")
         if stale_after_ns <= 0:
             raise ConfigError(f"stale_after_ns = {stale_after_ns!r}: must be > 0")
+        if mu_prior is not None and not 0 < mu_prior <= 5:
+            raise ConfigError(f"mu_prior = {mu_prior!r}: must be in (0, 5]")
         self.settings = settings
+        self.mu_prior = mu_prior
+        self.initial_grip_force_n = initial_grip_force_n
+        self.load_n: float | None = None
+        self.friction = FrictionEstimator(min(settings.gain * settings.phi_target, 1.0), prior=mu_prior)
+        self._last_load_stamp_ns: int | None = None
         self.transmission = transmission
         self.max_current_a = max_current_a
         self.stale_after_ns = stale_after_ns
@@ -66,9 +85,19 @@ class GripController:
         return Decision(self.grip_force_n, self.current_a(), False, reason, self.mu_hat)
 
     def on_estimate(
-        self, phi: float, valid: bool, stamp_ns: int, tangential_force_n: float, now_ns: int
+        self,
+        phi: float,
+        valid: bool,
+        stamp_ns: int,
+        tangential_force_n: float,
+        now_ns: int,
+        normal_force_n: float = math.nan,
     ) -> Decision:
-        """One control step for one slip estimate measured at ``stamp_ns``."""
+        """One control step for one slip estimate measured at ``stamp_ns``.
+
+        ``normal_force_n``: the measured normal force at the frame (better than the
+        commanded grip for mu_hat during transients); the commanded grip if NaN.
+        """
         if not valid or not math.isfinite(phi):
             return self._hold("invalid_estimate")
         if now_ns - stamp_ns > self.stale_after_ns:
@@ -82,6 +111,40 @@ class GripController:
         )
         self._last_step_stamp_ns = stamp_ns
         self.started = True
-        self.mu_hat = friction_estimate(tangential_force_n, phi, self.grip_force_n)
-        self.grip_force_n = grip_step(self.grip_force_n, phi, dt_s, self.settings)
+        f_n = normal_force_n if math.isfinite(normal_force_n) and normal_force_n > 0 else self.grip_force_n
+        s = self.settings
+        if s.law == "feedforward":
+            mu_measured = friction_estimate(tangential_force_n, phi, f_n)
+            if mu_measured is not None and phi >= MIN_PHI_FOR_FRICTION:
+                self.mu_hat = self.friction.update(mu_measured, phi)
+            load = self.load_n if self.load_n is not None else tangential_force_n
+            target = self._feedforward_target_n(load)
+            if target is not None:
+                self.grip_force_n = limit_grip_force(target, self.grip_force_n, dt_s, s)
+        else:
+            self.mu_hat = friction_estimate(tangential_force_n, phi, f_n)
+            self.grip_force_n = grip_step(self.grip_force_n, phi, dt_s, s)
+        return Decision(self.grip_force_n, self.current_a(), True, None, self.mu_hat)
+
+    def _feedforward_target_n(self, load_n: float) -> float | None:
+        mu = self.friction.mu_hat
+        if mu is None:
+            return None
+        ff = feedforward_grip_n(load_n, mu, self.settings.phi_target)
+        return max(ff, self.initial_grip_force_n)
+
+    def on_load(self, tangential_force_n: float, stamp_ns: int) -> Decision | None:
+        """The load at the force rate: the feed-forward step (None for the feedback laws,
+        or before any friction is known and no prior is set)."""
+        if not math.isfinite(tangential_force_n):
+            return None
+        self.load_n = tangential_force_n
+        previous, self._last_load_stamp_ns = self._last_load_stamp_ns, stamp_ns
+        if self.settings.law != "feedforward" or previous is None or stamp_ns <= previous:
+            return None
+        target = self._feedforward_target_n(tangential_force_n)
+        if target is None:
+            return None
+        self.grip_force_n = limit_grip_force(target, self.grip_force_n, (stamp_ns - previous) * 1e-9,
+                                             self.settings)
         return Decision(self.grip_force_n, self.current_a(), True, None, self.mu_hat)

@@ -33,6 +33,7 @@ class ControllerSettings:
     max_current_a: float = 1.0
     stale_after_ms: float = 100.0
     startup_period_s: float = 0.05
+    mu_prior: float | None = 0.3
 
 
 class ControllerService:
@@ -48,6 +49,7 @@ class ControllerService:
             initial_grip_force_n=settings.initial_grip_force_n,
             max_current_a=settings.max_current_a,
             stale_after_ns=int(settings.stale_after_ms * 1e6),
+            mu_prior=settings.mu_prior,
         )
         self.rt: Runtime | None = None
         self.last_wrench: Wrench | None = None
@@ -64,6 +66,11 @@ class ControllerService:
 
     def on_wrench(self, msg: Wrench) -> None:
         self.last_wrench = msg
+        if not msg.valid:
+            return
+        decision = self.core.on_load(math.hypot(msg.force_n[0], msg.force_n[1]), msg.stamp_ns)
+        if decision is not None and self.estimates_seen > 0:
+            self._publish(decision, math.nan, msg.stamp_ns)
 
     def on_startup_tick(self) -> None:
         """Command the start-up grip until the estimator speaks."""
@@ -76,7 +83,7 @@ class ControllerService:
         assert self.rt is not None
         self.estimates_seen += 1
         decision = self.core.on_estimate(
-            msg.phi, msg.valid, msg.stamp_ns, msg.tangential_force_n, self.rt.now_ns()
+            msg.phi, msg.valid, msg.stamp_ns, msg.tangential_force_n, self.rt.now_ns(), msg.normal_force_n
         )
         if decision.hold_reason:
             log.debug("holding %.3f N: %s", decision.grip_force_n, decision.hold_reason)
@@ -115,12 +122,16 @@ def add_controller_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--law", choices=LAWS, default=d.law, help="grip law (%(default)s)")
     g.add_argument("--phi-target", type=float, default=d.phi_target, help="Phi_d (%(default)s)")
     g.add_argument("--gain", type=float, default=None,
-                   help="k_d: N per unit phi for 'paper' (0.3), 1/unit phi for 'normalized' (2.5)")
+                   help="k_d: N per unit phi for 'paper' (0.3); 1/unit phi for 'normalized' (2.5, "
+                        "a loop gain k_d phi_d of 0.5) and 'feedforward' (0.5: mu_hat filter weight 0.1)")
     g.add_argument("--min-grip-force-n", type=float, default=d.min_grip_force_n)
     g.add_argument("--max-grip-force-n", type=float, default=d.max_grip_force_n)
     g.add_argument("--max-rate-n-per-s", type=float, default=d.max_rate_n_per_s)
     g.add_argument("--initial-grip-force-n", type=float, default=1.0,
                    help="start-up grip before the first valid estimate (%(default)s N)")
+    g.add_argument("--mu-prior", type=float, default=0.3,
+                   help="feedforward: the lowest friction expected, used until mu is estimated "
+                        "(a safe bound, not knowledge of mu; %(default)s)")
     g.add_argument("--stale-after-ms", type=float, default=100.0,
                    help="an estimate older than this holds the grip (%(default)s ms, 3 frames at 30 fps)")
     m = parser.add_argument_group("transmission (grip force -> motor current)")
@@ -131,7 +142,7 @@ def add_controller_args(parser: argparse.ArgumentParser) -> None:
     m.add_argument("--max-current-a", type=float, default=1.0, help="clamp (%(default)s A)")
 
 
-DEFAULT_GAIN = {"paper": 0.3, "normalized": 2.5}
+DEFAULT_GAIN = {"paper": 0.3, "normalized": 2.5, "feedforward": 0.5}
 
 
 def controller_settings(args: argparse.Namespace) -> ControllerSettings:
@@ -155,4 +166,5 @@ def controller_settings(args: argparse.Namespace) -> ControllerSettings:
         initial_grip_force_n=args.initial_grip_force_n,
         max_current_a=args.max_current_a,
         stale_after_ms=args.stale_after_ms,
+        mu_prior=args.mu_prior,
     )

@@ -1,19 +1,186 @@
-"""`slipgrip demo` and `slipgrip scenario`: runs on the simulated rig.
+"""``slipgrip scenario NAME|FILE`` and ``slipgrip demo``: experiments on the simulated rig.
 
-Until the simulated rig lands, ``demo`` prints the rendered loading sequence
-(services.sim.loading); ``scenario`` is not available yet.
+Real time (the default) starts every process: two loopback CAN buses, the rig
+(hosting the simulated force board and drive), camera, force, motor,
+estimator, controller and recorder, runs the scenario, stops them all.
+``--lockstep`` runs the same estimator, controller, camera and recorder code
+with the rig's direct devices on the in-process runtime, on a simulated clock,
+faster than real time. Both write an MCAP of everything, a PNG laid out like
+the paper's Figs. 8-9 and a summary (text on stdout, JSON beside the MCAP).
 """
 
 from __future__ import annotations
 
+import argparse
+import json
+import logging
+import math
 import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from common import keys
+from common.errors import ConfigError, SlipgripError
+from common.inprocess import InProcessBus
+from services.camera.camera import SimCameraConfig
+from services.camera.service import CameraService
+from services.controller.service import ControllerService
+from services.estimator.service import EstimatorService, EstimatorSettings
+from services.recorder.recorder import Recorder, RecorderConfig
+from services.sim.rig import RigService, RigSimSettings
+from services.sim.scenario_config import Scenario, add_override_args, load_scenario, scenario_names
+from services.sim.summary import RunSummary, format_summary, summarize
+
+log = logging.getLogger(__name__)
+
+#: the simulated clock of a lockstep run starts here (2024-01-01T00:00:00Z), so runs repeat
+LOCKSTEP_EPOCH_NS = 1_704_067_200_000_000_000
+
+
+@dataclass
+class RunResult:
+    mcap: Path
+    png: Path
+    summary_json: Path
+    summary: RunSummary
+    wall_s: float
+
+
+class Progress:
+    """One updating line on a terminal; a line every few seconds into a log."""
+
+    def __init__(self, prefix: str, total_s: float, enabled: bool = True) -> None:
+        self.prefix, self.total_s, self.enabled = prefix, total_s, enabled
+        self.tty = sys.stderr.isatty()
+        self._last = -math.inf
+
+    def update(self, t_s: float, extra: str = "") -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if not self.tty and now - self._last < 5.0 and t_s < self.total_s:
+            return
+        self._last = now
+        end = "\r" if self.tty else "\n"
+        sys.stderr.write(f"{self.prefix} t = {t_s:6.1f} / {self.total_s:.1f} s  {extra}   {end}")
+        sys.stderr.flush()
+
+    def done(self) -> None:
+        if self.enabled and self.tty:
+            sys.stderr.write("\n")
+
+
+def _metadata(scn: Scenario, mode: str) -> dict[str, dict[str, str]]:
+    return {
+        "scenario": {
+            "name": scn.name,
+            "source": scn.source,
+            "mode": mode,
+            "mu": f"{scn.model.mu:g}",
+            "law": scn.controller.control.law,
+            "load_profile": scn.load.text(),
+            "duration_s": f"{scn.duration_s:g}",
+            "seed": str(scn.seed),
+        }
+    }
+
+
+def run_lockstep(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tuple[int, float]:
+    """Run ``scn`` on the in-process runtime; returns (scenario start ns, wall seconds)."""
+    wall0 = time.monotonic()
+    bus = InProcessBus(start_ns=LOCKSTEP_EPOCH_NS)
+    try:
+        rig = RigService(
+            RigSimSettings(
+                model=scn.model,
+                load=scn.load,
+                initial_grip_force_n=scn.initial_grip_force_n,
+                devices="direct",
+                seed=scn.seed,
+            )
+        )
+        # the recorder first, so it hears everything from t = 0
+        bus.add(Recorder(RecorderConfig(path=str(out_mcap), key_expr=f"{keys.ROOT}/**",
+                                        metadata=_metadata(scn, "lockstep"))), name="recorder")
+        bus.add(rig)
+        cam = scn.camera
+        bus.add(CameraService(SimCameraConfig(fps=cam.fps, pixels_per_m=cam.pixels_per_m,
+                                              noise_std=cam.noise_std, blur_px=cam.blur_px, seed=scn.seed)))
+        bus.add(EstimatorService(EstimatorSettings(rig=scn.estimator_rig)))
+        bus.add(ControllerService(scn.controller))
+        start_ns = bus.now_ns
+        bar = Progress(f"[{scn.name} lockstep]", scn.duration_s, progress)
+        step_s = 0.5
+        t = 0.0
+        while t < scn.duration_s - 1e-9:
+            dt = min(step_s, scn.duration_s - t)
+            bus.run_for(dt)
+            t += dt
+            w = rig.world
+            bar.update(t, f"phi {min(w.phi, 9.99):5.3f}  f_g {w.grip_force_n:6.2f} N  f_l {w.load_n:5.2f} N")
+    finally:
+        bus.close()
+    bar.done()
+    return start_ns, time.monotonic() - wall0
+
+
+def finish(scn: Scenario, mcap: Path, start_ns: int, wall_s: float) -> RunResult:
+    """Summary and figure of a finished run."""
+    from services.recorder.plot import collect, draw
+
+    summary = summarize(
+        mcap, scenario=scn.name, law=scn.controller.control.law, mu=scn.model.mu,
+        phi_target=scn.phi_target, load=scn.load, start_ns=start_ns, duration_s=scn.duration_s,
+    )
+    png = mcap.with_suffix(".png")
+    draw(collect(mcap, time_base="stamp"), png, title=scn.description)
+    summary_json = mcap.with_suffix(".summary.json")
+    doc = summary.as_dict() | {"wall_s": wall_s, "mcap": str(mcap), "png": str(png)}
+    summary_json.write_text(json.dumps(doc, indent=2, allow_nan=True) + "\n")
+    return RunResult(mcap, png, summary_json, summary, wall_s)
+
+
+def run(scn: Scenario, out_mcap: Path, *, lockstep: bool, progress: bool = True) -> RunResult:
+    out_mcap.parent.mkdir(parents=True, exist_ok=True)
+    if lockstep:
+        start_ns, wall_s = run_lockstep(scn, out_mcap, progress=progress)
+    else:
+        from services.sim.realtime import run_realtime
+
+        start_ns, wall_s = run_realtime(scn, out_mcap, progress=progress)
+    return finish(scn, out_mcap, start_ns, wall_s)
+
+
+def build_parser(prog: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    if prog.endswith("scenario"):
+        p.add_argument("scenario", help=f"a scenario name ({', '.join(scenario_names())}) or FILE.toml")
+    p.add_argument("--lockstep", action="store_true",
+                   help="in-process on a simulated clock, faster than real time")
+    p.add_argument("-o", "--output", default=None, metavar="OUT.mcap",
+                   help="the recording (default out/<scenario>[-lockstep].mcap); PNG and JSON beside it")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    add_override_args(p)
+    return p
 
 
 def main(argv: list[str]) -> int:
-    if argv and argv[0] == "demo":
-        from services.sim.loading import print_loading_table
-
-        print_loading_table()
-        return 0
-    print("slipgrip scenario: the simulated rig is not built yet (issue 6)", file=sys.stderr)
-    return 2
+    demo = bool(argv) and argv[0] == "demo"
+    prog = "slipgrip demo" if demo else "slipgrip scenario"
+    args = build_parser(prog).parse_args(argv[1:] if demo else argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        scn = load_scenario("demo" if demo else args.scenario, args)
+        default = Path("out") / f"{scn.name}{'-lockstep' if args.lockstep else ''}.mcap"
+        out = Path(args.output) if args.output else default
+        result = run(scn, out, lockstep=args.lockstep, progress=not args.quiet)
+    except (ConfigError, SlipgripError) as err:
+        print(f"{prog}: {err}", file=sys.stderr)
+        return 2
+    print(format_summary(result.summary))
+    print(f"  wall time {result.wall_s:.1f} s for {scn.duration_s:g} s of scenario")
+    print(f"  recording {result.mcap}")
+    print(f"  figure    {result.png}")
+    print(f"  summary   {result.summary_json}")
+    return 0

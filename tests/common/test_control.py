@@ -63,3 +63,23 @@ def test_friction_estimate():
 def test_bad_settings_are_named(kwargs):
     with pytest.raises(ConfigError, match=next(iter(kwargs))):
         ControlSettings(**kwargs)
+
+
+def test_release_is_slower_than_grip():
+    s = ControlSettings(max_rate_n_per_s=200.0, max_release_rate_n_per_s=50.0)
+    assert limit_grip_force(20.0, 10.0, 0.01, s) == pytest.approx(12.0)
+    assert limit_grip_force(0.0, 10.0, 0.01, s) == pytest.approx(9.5)
+
+
+def test_friction_estimator_weights_by_conditioning():
+    from common.control import FrictionEstimator
+
+    f = FrictionEstimator(beta=0.1, prior=0.3, prior_phi=0.1)
+    assert f.mu_hat == pytest.approx(0.3) and f.measurements == 0
+    f.update(1.0, phi=0.02)  # ill-conditioned: barely moves the estimate
+    assert f.mu_hat < 0.32
+    for _ in range(60):
+        f.update(0.5, phi=0.2)
+    assert f.mu_hat == pytest.approx(0.5, rel=0.01)
+    with pytest.raises(ValueError):
+        f.update(-1.0, phi=0.2)

@@ -16,7 +16,7 @@ def _ctl(**kw):
 
 def test_transmission_round_trip_and_scale():
     t = Transmission()
-    assert t.newtons_per_amp == pytest.approx(0.0232 * 19 * 0.7 / 0.006)
+    assert t.newtons_per_amp == pytest.approx(0.0369 * 12 * 0.7 / 0.006)
     assert t.force_for_current_n(t.current_for_force_a(3.3)) == pytest.approx(3.3)
 
 

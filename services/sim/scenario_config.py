@@ -1,0 +1,173 @@
+"""Scenario files (``scenarios/*.toml``) and their command-line overrides.
+
+A scenario is the rig (friction, start-up grip, the true finger), the load
+profile, the camera, the controller and the estimator's settings, and a
+duration. See ``scenarios/paper-fig8.toml`` for the layout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from common.config import RigSettings
+from common.control import LAWS, ControlSettings
+from common.errors import ConfigError
+from common.physics import Finger
+from services.controller.service import DEFAULT_GAIN, ControllerSettings
+from services.sim.world import LoadProfile, RigModel
+
+SCENARIO_DIR = Path(__file__).resolve().parents[2] / "scenarios"
+
+
+@dataclass(frozen=True)
+class CameraSettings:
+    fps: float = 25.0
+    pixels_per_m: float = 3500.0
+    noise_std: float = 2.0
+    blur_px: float = 0.8
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One experiment on the simulated rig."""
+
+    name: str
+    description: str
+    duration_s: float
+    seed: int
+    model: RigModel
+    initial_grip_force_n: float
+    load: LoadProfile
+    camera: CameraSettings
+    controller: ControllerSettings
+    estimator_rig: RigSettings = field(default_factory=RigSettings)
+    source: str = ""
+
+    @property
+    def phi_target(self) -> float:
+        return self.controller.control.phi_target
+
+
+def scenario_names() -> list[str]:
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def resolve(name_or_file: str) -> Path:
+    """A scenario name (``scenarios/NAME.toml``) or a file path. Raises ConfigError."""
+    path = Path(name_or_file)
+    if path.suffix == ".toml" or path.exists():
+        if not path.is_file():
+            raise ConfigError(f"scenario file {name_or_file}: no such file")
+        return path
+    candidate = SCENARIO_DIR / f"{name_or_file}.toml"
+    if not candidate.is_file():
+        raise ConfigError(f"unknown scenario {name_or_file!r}; one of {', '.join(scenario_names())} or a FILE.toml")
+    return candidate
+
+
+def _table(doc: dict[str, Any], name: str) -> dict[str, Any]:
+    value = doc.get(name, {})
+    if not isinstance(value, dict):
+        raise ConfigError(f"scenario [{name}] must be a table")
+    return value
+
+
+def load_scenario(name_or_file: str, overrides: argparse.Namespace | None = None) -> Scenario:
+    """Read a scenario and apply the command-line overrides. Raises ConfigError."""
+    path = resolve(name_or_file)
+    try:
+        doc = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"scenario {path}: not valid TOML: {err}") from err
+    o = vars(overrides) if overrides is not None else {}
+    rig_t, load_t, cam_t, ctl_t, est_t = (
+        _table(doc, n) for n in ("rig", "load", "camera", "controller", "estimator")
+    )
+    nominal = Finger()
+    true_finger = Finger(
+        youngs_modulus_pa=float(o.get("rig_youngs_modulus_pa") or rig_t.get("youngs_modulus_pa", nominal.youngs_modulus_pa)),
+        poisson_ratio=float(rig_t.get("poisson_ratio", nominal.poisson_ratio)),
+        radius_m=float(rig_t.get("finger_radius_m", nominal.radius_m)),
+    )
+    mu = float(o.get("mu") or rig_t.get("mu", 0.3))
+    model = RigModel(finger=true_finger, mu=mu, mu_kinetic=rig_t.get("mu_kinetic"))
+    profile_text = o.get("load_profile") or load_t.get("profile")
+    if not profile_text:
+        raise ConfigError(f"scenario {path}: [load] profile is missing")
+    load = LoadProfile.parse(str(profile_text))
+    camera = CameraSettings(
+        fps=float(cam_t.get("fps", 25.0)),
+        pixels_per_m=float(cam_t.get("pixels_per_m", 3500.0)),
+        noise_std=float(cam_t.get("noise_std", 2.0)),
+        blur_px=float(cam_t.get("blur_px", 0.8)),
+    )
+    law = o.get("law") or ctl_t.get("law", "paper")
+    if law not in LAWS:
+        raise ConfigError(f"law = {law!r}: must be one of {', '.join(LAWS)}")
+    if o.get("gain") is not None:
+        gain = float(o["gain"])
+    elif o.get("law") and o["law"] != ctl_t.get("law"):
+        gain = DEFAULT_GAIN[law]
+    else:
+        gain = float(ctl_t.get("gain", DEFAULT_GAIN[law]))
+    defaults = ControlSettings()
+    control = ControlSettings(
+        law=law,
+        phi_target=float(ctl_t.get("phi_target", 0.2)),
+        gain=gain,
+        min_grip_force_n=float(ctl_t.get("min_grip_force_n", defaults.min_grip_force_n)),
+        max_grip_force_n=float(ctl_t.get("max_grip_force_n", defaults.max_grip_force_n)),
+        max_rate_n_per_s=float(ctl_t.get("max_rate_n_per_s", defaults.max_rate_n_per_s)),
+    )
+    initial = float(rig_t.get("initial_grip_force_n", 5.0))
+    controller = ControllerSettings(
+        control=control,
+        initial_grip_force_n=float(ctl_t.get("initial_grip_force_n", initial)),
+        max_current_a=float(ctl_t.get("max_current_a", 1.5)),
+        mu_prior=float(ctl_t.get("mu_prior", 0.3)),
+    )
+    est_finger = Finger(
+        youngs_modulus_pa=float(o.get("estimator_youngs_modulus_pa") or est_t.get("youngs_modulus_pa", nominal.youngs_modulus_pa)),
+        poisson_ratio=float(est_t.get("poisson_ratio", nominal.poisson_ratio)),
+        radius_m=float(est_t.get("finger_radius_m", nominal.radius_m)),
+    )
+    base_rig = RigSettings()
+    estimator_rig = RigSettings(finger=est_finger, vision=replace(base_rig.vision, pixels_per_m=camera.pixels_per_m))
+    duration = float(o.get("duration") or doc.get("duration_s", 20.0))
+    if not (math.isfinite(duration) and 0 < duration <= 3600):
+        raise ConfigError(f"duration = {duration!r}: must be in (0, 3600] s")
+    seed = o.get("seed")
+    return Scenario(
+        name=path.stem,
+        description=str(doc.get("description", path.stem)),
+        duration_s=duration,
+        seed=int(seed if seed is not None else doc.get("seed", 0)),
+        model=model,
+        initial_grip_force_n=initial,
+        load=load,
+        camera=camera,
+        controller=controller,
+        estimator_rig=estimator_rig,
+        source=str(path),
+    )
+
+
+def add_override_args(parser: argparse.ArgumentParser) -> None:
+    """--mu, --load-profile, --law, --gain, --duration, --seed and the finger overrides."""
+    g = parser.add_argument_group("overrides of the scenario file")
+    g.add_argument("--mu", type=float, default=None, help="friction coefficient of the simulated contact")
+    g.add_argument("--load-profile", default=None, metavar='"t:f,..."',
+                   help="tangential load, seconds:newtons, linear between points")
+    g.add_argument("--law", choices=LAWS, default=None, help="grip law")
+    g.add_argument("--gain", type=float, default=None, help="k_d of the law")
+    g.add_argument("--duration", type=float, default=None, help="seconds")
+    g.add_argument("--seed", type=int, default=None, help="noise seed")
+    g.add_argument("--rig-youngs-modulus-pa", type=float, default=None,
+                   help="the simulated finger's true E (the estimator keeps its nominal one)")
+    g.add_argument("--estimator-youngs-modulus-pa", type=float, default=None,
+                   help="the E the estimator assumes (e.g. from `slipgrip calibrate compliance`)")

@@ -1,0 +1,215 @@
+"""The physical world of the simulated 1-DOF gripper, free of I/O.
+
+    motor current -> torque -> gear and pinion (efficiency) -> slider force
+    slider: m dv/dt = F_motor - f_g(d) - c v,   d = indentation of the finger
+    Hertz:  f_g = (4/3) E* sqrt(R) d^(3/2),     a = sqrt(R d)
+    load f_l on the object from a time profile, along the plate's +y axis
+    stuck while f_l < mu f_g: the quasi-static Cattaneo-Mindlin state the paper
+    assumes (phi = f_l / (mu f_g), stick radius, displacement delta);
+    gross slip when f_l >= mu f_g: the object slides under kinetic friction
+    mu_k f_g, m_o ds'/dt = f_l - mu_k f_g, and sticks again once it stops with
+    f_l < mu f_g. The slip distance s moves the dot in the image.
+
+The paper-faithful model is monotonic (no Mindlin-Deresiewicz history). The
+simulator warns, once per crossing, when a/R exceeds 0.3 and carries on.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+from common.errors import ConfigError
+from common.physics import (
+    Finger,
+    contact_radius_m,
+    displacement_m,
+    hertz_validity_warning,
+    stick_radius_m,
+)
+from common.transmission import Transmission
+
+log = logging.getLogger(__name__)
+
+MAX_SUBSTEP_S = 2.5e-4
+
+
+@dataclass(frozen=True)
+class LoadProfile:
+    """Tangential load against time: piecewise linear between (t_s, force_n) points,
+    constant before the first and after the last."""
+
+    points: tuple[tuple[float, float], ...]
+
+    def __post_init__(self) -> None:
+        if not self.points:
+            raise ConfigError("load profile: needs at least one t:f point")
+        times = [t for t, _ in self.points]
+        if any(b < a for a, b in zip(times, times[1:], strict=False)):
+            raise ConfigError(f"load profile {self.text()}: times must not decrease")
+        for t, f in self.points:
+            if not (math.isfinite(t) and math.isfinite(f) and f >= 0):
+                raise ConfigError(f"load profile point {t}:{f}: need finite t and f >= 0")
+
+    @classmethod
+    def parse(cls, text: str) -> LoadProfile:
+        """'t:f,t:f,...' (seconds:newtons). Raises ConfigError naming the bad point."""
+        points = []
+        for item in text.split(","):
+            item = item.strip()
+            if not item:
+                continue
+            try:
+                t, f = item.split(":")
+                points.append((float(t), float(f)))
+            except ValueError as err:
+                raise ConfigError(f"--load-profile {text!r}: {item!r} is not t:f") from err
+        return cls(tuple(points))
+
+    def text(self) -> str:
+        return ",".join(f"{t:g}:{f:g}" for t, f in self.points)
+
+    def at(self, t_s: float) -> float:
+        """The load at ``t_s``, N."""
+        pts = self.points
+        if t_s <= pts[0][0]:
+            return pts[0][1]
+        for (t0, f0), (t1, f1) in zip(pts, pts[1:], strict=False):
+            if t_s < t1:
+                return f0 if t1 == t0 else f0 + (f1 - f0) * (t_s - t0) / (t1 - t0)
+        return pts[-1][1]
+
+    def steps(self, min_change_n: float = 0.05) -> list[tuple[float, float, float]]:
+        """The load changes as (start_s, end_s, new_load_n): segments where the load moves."""
+        out = []
+        for (t0, f0), (t1, f1) in zip(self.points, self.points[1:], strict=False):
+            if abs(f1 - f0) >= min_change_n:
+                out.append((t0, t1, f1))
+        return out
+
+
+@dataclass(frozen=True)
+class RigModel:
+    """Constants of the simulated gripper and object."""
+
+    finger: Finger = field(default_factory=Finger)
+    mu: float = 0.3
+    mu_kinetic: float | None = None  # default 0.8 mu
+    transmission: Transmission = field(default_factory=Transmission)
+    slider_mass_kg: float = 0.3
+    slider_damping_n_s_per_m: float = 40.0
+    object_mass_kg: float = 0.15
+
+    def __post_init__(self) -> None:
+        if not 0 < self.mu <= 5:
+            raise ConfigError(f"mu = {self.mu!r}: must be in (0, 5]")
+        if self.mu_kinetic is not None and not 0 < self.mu_kinetic <= self.mu:
+            raise ConfigError(f"mu_kinetic = {self.mu_kinetic!r}: must be in (0, mu]")
+        for name in ("slider_mass_kg", "slider_damping_n_s_per_m", "object_mass_kg"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} = {getattr(self, name)!r}: must be > 0")
+
+    @property
+    def mu_k(self) -> float:
+        return self.mu_kinetic if self.mu_kinetic is not None else 0.8 * self.mu
+
+
+class World:
+    """State of the gripper, finger and object; advanced by :meth:`step`."""
+
+    def __init__(self, model: RigModel, initial_grip_force_n: float = 1.0) -> None:
+        self.model = model
+        f = model.finger
+        self._k_hertz = (4.0 / 3.0) * f.effective_modulus_pa * math.sqrt(f.radius_m)
+        # Start at rest with the finger pressed by the start-up grip.
+        self.indentation_m = (initial_grip_force_n / self._k_hertz) ** (2.0 / 3.0)
+        self.velocity_m_s = 0.0
+        self.position_m = self.indentation_m
+        self.load_n = 0.0
+        self.slip_m = 0.0
+        self.slip_velocity_m_s = 0.0
+        self.sliding = False
+        self.gross_slip_events = 0
+        self.time_s = 0.0
+        self._warned = False
+
+    # -------------------------------------------------------------- derived state
+    @property
+    def grip_force_n(self) -> float:
+        d = self.indentation_m
+        return self._k_hertz * d**1.5 if d > 0 else 0.0
+
+    @property
+    def contact_radius_m(self) -> float:
+        return contact_radius_m(self.grip_force_n, self.model.finger)
+
+    @property
+    def phi(self) -> float:
+        """f_l / (mu f_g); >= 1 in gross slip, inf with no grip."""
+        f_g = self.grip_force_n
+        if f_g <= 0:
+            return math.inf if self.load_n > 0 else 0.0
+        return self.load_n / (self.model.mu * f_g)
+
+    @property
+    def displacement_m(self) -> float:
+        """Cattaneo-Mindlin delta (quasi-static, monotonic); its phi = 1 value while sliding."""
+        f_g = self.grip_force_n
+        if f_g <= 0:
+            return 0.0
+        phi = min(self.phi, 1.0)
+        return displacement_m(phi, self.model.mu, f_g, self.model.finger)
+
+    @property
+    def stick_radius_m(self) -> float:
+        return stick_radius_m(self.contact_radius_m, min(self.phi, 1.0))
+
+    def wrench(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """What the F/T sensor under the plate measures: load along +y, grip along -z."""
+        return (0.0, self.load_n, -self.grip_force_n), (0.0, 0.0, 0.0)
+
+    # -------------------------------------------------------------- dynamics
+    def step(self, dt_s: float, current_a: float, load_n: float) -> None:
+        """Advance by ``dt_s`` with the motor current and the load held over the step."""
+        if dt_s <= 0:
+            return
+        self.load_n = max(load_n, 0.0)
+        m = self.model
+        motor_force = m.transmission.force_for_current_n(current_a)
+        n = max(1, math.ceil(dt_s / MAX_SUBSTEP_S))
+        h = dt_s / n
+        for _ in range(n):
+            # slider: semi-implicit Euler (stable for the stiff contact at this step)
+            accel = (motor_force - self.grip_force_n - m.slider_damping_n_s_per_m * self.velocity_m_s) / m.slider_mass_kg
+            self.velocity_m_s += accel * h
+            self.position_m += self.velocity_m_s * h
+            self.indentation_m = max(self.position_m, 0.0)
+            self._friction(h)
+        self.time_s += dt_s
+        self._check_validity()
+
+    def _friction(self, h: float) -> None:
+        m = self.model
+        f_g = self.grip_force_n
+        if not self.sliding:
+            if self.load_n >= m.mu * f_g and self.load_n > 0:
+                self.sliding = True
+                self.gross_slip_events += 1
+                log.info("gross slip at t = %.3f s: f_l %.3f N >= mu f_g %.3f N",
+                         self.time_s, self.load_n, m.mu * f_g)
+            else:
+                return
+        accel = (self.load_n - m.mu_k * f_g) / m.object_mass_kg
+        self.slip_velocity_m_s += accel * h
+        if self.slip_velocity_m_s <= 0.0:
+            self.slip_velocity_m_s = 0.0
+            if self.load_n < m.mu * f_g:
+                self.sliding = False
+        self.slip_m += self.slip_velocity_m_s * h
+
+    def _check_validity(self) -> None:
+        text = hertz_validity_warning(self.contact_radius_m, self.model.finger)
+        if text and not self._warned:
+            log.warning("t = %.2f s: %s", self.time_s, text)
+        self._warned = text is not None

@@ -1,0 +1,72 @@
+"""Scenarios in lockstep: outputs, determinism, overrides, the closed loop's behaviour."""
+
+import json
+
+import pytest
+
+from common.errors import ConfigError
+from services.recorder.mcapio import iter_messages
+from services.sim.scenario import main, run
+from services.sim.scenario_config import load_scenario
+
+
+def _overrides(**kw):
+    import argparse
+
+    base = dict(mu=None, load_profile=None, law=None, gain=None, duration=None, seed=None,
+                rig_youngs_modulus_pa=None, estimator_youngs_modulus_pa=None)
+    base.update(kw)
+    return argparse.Namespace(**base)
+
+
+def test_overrides_and_errors():
+    s = load_scenario("paper-fig8", _overrides(mu=0.8, law="normalized", duration=5, load_profile="0:0,1:1"))
+    assert s.model.mu == 0.8 and s.controller.control.law == "normalized"
+    assert s.controller.control.gain == 2.5  # the law's default gain, not the file's paper gain
+    assert s.duration_s == 5 and s.load.at(2) == 1.0
+    with pytest.raises(ConfigError, match="unknown scenario"):
+        load_scenario("nope")
+    with pytest.raises(ConfigError, match="load-profile"):
+        load_scenario("demo", _overrides(load_profile="a:b"))
+
+
+@pytest.fixture(scope="module")
+def short_demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo") / "demo.mcap"
+    scn = load_scenario("demo", _overrides(duration=7.0, load_profile="0:0,2:0,2.2:1.37,5:1.37,5.2:2.74"))
+    return scn, run(scn, out, lockstep=True, progress=False)
+
+
+def test_lockstep_writes_mcap_png_and_summary(short_demo):
+    scn, result = short_demo
+    assert result.png.stat().st_size > 10_000
+    doc = json.loads(result.summary_json.read_text())
+    assert doc["scenario"] == "demo" and len(doc["steps"]) == 2
+    keys = {m.key.split("/", 2)[2] for m in iter_messages(result.mcap)}
+    for k in ("camera/frame", "force/wrench", "estimator/slip", "controller/grip", "motor/current_cmd",
+              "motor/state", "sim/truth"):
+        assert k in keys
+
+
+def test_feedforward_holds_phi_near_target_without_gross_slip(short_demo):
+    _, result = short_demo
+    s = result.summary
+    assert s.gross_slip_events == 0
+    assert s.rms_phi_error is not None and s.rms_phi_error < 0.03
+    for step in s.steps:
+        assert step.peak_phi < 0.25
+        assert step.settling_time_s is not None and step.settling_time_s <= 0.5
+
+
+def test_same_lockstep_run_twice_is_identical(short_demo, tmp_path):
+    scn, first = short_demo
+    second = run(scn, tmp_path / "again.mcap", lockstep=True, progress=False)
+    a = [(m.key, m.payload, m.log_time_ns) for m in iter_messages(first.mcap)]
+    b = [(m.key, m.payload, m.log_time_ns) for m in iter_messages(second.mcap)]
+    assert a == b
+    assert first.summary == second.summary
+
+
+def test_cli_bad_scenario_exits_2(capsys):
+    assert main(["nope", "--lockstep"]) == 2
+    assert "unknown scenario" in capsys.readouterr().err
