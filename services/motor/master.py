@@ -6,7 +6,8 @@
 2. motor data by SDO: rated torque 0x6076, nominal current 0x3001:01, output
    current limit 0x3001:02, torque constant 0x3001:05;
 3. modes of operation 0x6060 = 10 (CST), communication cycle period 0x1006,
-   producer heartbeat 0x1017;
+   producer heartbeat 0x1017, heartbeat consumer 0x1016:01 on the master's own
+   heartbeat (the drive faults to 0 A if the master dies);
 4. PDOs by SDO: RPDO1 = controlword 0x6040 + target torque 0x6071 (sync),
    TPDO1 = statusword 0x6041 + modes display 0x6061 + current actual averaged
    0x30D1:01 (sync), TPDO2 = position 0x6064 + velocity 0x606C (sync), the rest
@@ -48,6 +49,7 @@ from services.motor.od import build_object_dictionary
 logger = logging.getLogger(__name__)
 
 INT16_MAX = 32767
+NMT_OPERATIONAL = 5  # state byte of our heartbeat
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,10 @@ class MasterConfig:
     pinion revolution. ``pinion_radius_m``: pitch radius of the pinion that moves
     the finger; position_m = counts / counts_per_rev / gear_ratio * 2 pi r.
     ``feedback_timeout_s``: TPDO silence after which the feedback is stale.
+    ``heartbeat_ms``: heartbeat period of the drive (0x1017) and of the master,
+    which sends its own as node ``master_node_id``. ``watchdog_ms``: the drive's
+    heartbeat consumer time for the master (0x1016:01); if the master falls
+    silent that long the drive faults (0 A). 0 disables it.
     """
 
     node_id: int = 1
@@ -73,6 +79,8 @@ class MasterConfig:
     state_timeout_s: float = 2.0
     heartbeat_ms: int = 100
     feedback_timeout_s: float = 0.2
+    master_node_id: int = 127
+    watchdog_ms: int = 500
 
     def __post_init__(self) -> None:
         def check(name: str, ok: bool, accepted: str) -> None:
@@ -91,6 +99,11 @@ class MasterConfig:
         check("state_timeout_s", self.state_timeout_s > 0, "> 0 s")
         check("heartbeat_ms", 0 <= self.heartbeat_ms <= 65535, "0..65535 ms")
         check("feedback_timeout_s", self.feedback_timeout_s > 0, "> 0 s")
+        check("master_node_id", 1 <= self.master_node_id <= 127
+              and self.master_node_id != self.node_id, "1..127, not the drive's node_id")
+        check("watchdog_ms", self.watchdog_ms == 0 or (
+            self.heartbeat_ms > 0 and 3 * self.heartbeat_ms <= self.watchdog_ms <= 65535),
+            "0 (off) or 3 x heartbeat_ms..65535 ms")
 
     @property
     def period_s(self) -> float:
@@ -250,6 +263,7 @@ class Epos4Master:
         node.sdo[obj.MODES_OF_OPERATION].raw = obj.Mode.CYCLIC_SYNC_TORQUE
         node.sdo[obj.COMMUNICATION_CYCLE_PERIOD].raw = round(self.config.period_s * 1e6)
         node.sdo[obj.PRODUCER_HEARTBEAT_TIME].raw = self.config.heartbeat_ms
+        self._set_watchdog(self.config.watchdog_ms)
         layouts: dict[tuple[str, int], list[tuple[int, int]]] = {
             ("rpdo", 1): [(obj.CONTROLWORD, 0), (obj.TARGET_TORQUE, 0)],
             ("tpdo", 1): [(obj.STATUSWORD, 0), (obj.MODES_OF_OPERATION_DISPLAY, 0),
@@ -269,6 +283,10 @@ class Epos4Master:
                 pdo.save()
         node.tpdo[1].add_callback(self._on_tpdo1)
         node.tpdo[2].add_callback(self._on_tpdo2)
+
+    def _set_watchdog(self, time_ms: int) -> None:
+        value = (self.config.master_node_id << 16) | time_ms if time_ms else 0
+        self.node.sdo[obj.CONSUMER_HEARTBEAT_TIME][1].raw = value
 
     # --- state machine -----------------------------------------------------------------
     def enable(self) -> None:
@@ -433,6 +451,8 @@ class Epos4Master:
         period = self.config.period_s
         rpdo = self.node.rpdo[1]
         next_t = time.monotonic()
+        heartbeat_s = self.config.heartbeat_ms / 1000.0
+        next_heartbeat = next_t
         while not self._stop.is_set():
             now = time.monotonic()
             with self._lock:
@@ -448,6 +468,10 @@ class Epos4Master:
                 self._network.sync.transmit()
                 self._sent_permille = permille
                 self.cycle_count += 1
+                if heartbeat_s > 0 and now >= next_heartbeat:
+                    self._network.send_message(0x700 + self.config.master_node_id,
+                                               bytes([NMT_OPERATIONAL]))
+                    next_heartbeat = max(next_heartbeat + heartbeat_s, now)
             except (can.CanError, RuntimeError) as err:
                 self.last_error = f"CAN send failed: {err}"
                 logger.warning("EPOS4 cycle: %s", self.last_error)
@@ -539,6 +563,12 @@ class Epos4Master:
         With ``hold`` the last set-point stays on the drive (no more SYNC/RPDO).
         Never raises; a failure to disable is logged at ERROR.
         """
+        if self._started and hold:
+            try:  # we stop our heartbeat: the drive must not fault on it
+                self._set_watchdog(0)
+            except (SdoCommunicationError, SdoAbortedError, can.CanError) as err:
+                logger.error("EPOS4 node %d: could not switch the watchdog off, the drive "
+                             "will fault when our heartbeat stops: %s", self.config.node_id, err)
         if self._started and not hold:
             try:
                 self.disable()
@@ -550,8 +580,9 @@ class Epos4Master:
             self._thread.join(timeout=2.0)
             self._thread = None
         if self._started and not hold:
-            try:  # belt and braces: the controlword once more by SDO
+            try:  # belt and braces: the controlword once more by SDO; watchdog off
                 self.node.sdo[obj.CONTROLWORD].raw = obj.CW_DISABLE_VOLTAGE
+                self._set_watchdog(0)
             except (SdoCommunicationError, SdoAbortedError, can.CanError) as err:
                 logger.error("EPOS4 node %d: SDO disable failed: %s", self.config.node_id, err)
         self._started = False

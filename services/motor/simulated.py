@@ -19,6 +19,9 @@ and the behaviour a master sees on the bus:
   rated torque 0x6076, limited by 0x6072 and the output current limit 0x3001:02,
   through a first-order current loop (time constant ``current_time_constant_s``)
   evaluated exactly at any instant, so it needs no thread;
+- heartbeat consumer 0x1016:01 (producer id << 16 | ms): once the producer's
+  heartbeat was seen, its loss is a fault (EMCY 0x8130), so a master that dies
+  leaves the motor at 0 A, as on the real drive;
 - EMCY on an injected fault (``inject_fault``) and on its reset.
 
 The simulated rig reads ``actual_current_a`` and feeds ``position_counts`` /
@@ -130,6 +133,8 @@ class SimulatedEpos4:
         self._heartbeat_period_s = 0.0
         self._heartbeat_wake = threading.Event()
         self._heartbeat_thread: threading.Thread | None = None
+        self._consumer: tuple[int, float] | None = None  # (producer node id, timeout s)
+        self._consumer_seen: float | None = None
         self._tau_s = self.config.current_time_constant_s
         self._state = obj.State.NOT_READY_TO_SWITCH_ON
         self._controlword = 0
@@ -184,6 +189,9 @@ class SimulatedEpos4:
                 return
             self._started = False
             self._heartbeat_wake.set()
+            if self._consumer is not None:
+                self._network.unsubscribe(0x700 + self._consumer[0], self._on_consumer_heartbeat)
+                self._consumer = None
             for cob_id in list(self._subscribed):
                 self._unsubscribe(cob_id)
             self._network.unsubscribe(0x000, self._on_nmt)
@@ -209,27 +217,64 @@ class SimulatedEpos4:
         self._set_state(obj.State.SWITCH_ON_DISABLED)  # self-test passed
 
     def _heartbeat(self) -> None:
+        """Housekeeping thread: our heartbeat, and the consumer watch of 0x1016."""
+        next_beat = time.monotonic()
         while True:
             with self._lock:
                 if not self._started:
                     return
+                now = time.monotonic()
                 period_s = self._heartbeat_period_s
-                if period_s > 0:
+                if period_s > 0 and now >= next_beat:
                     state = NMT_STATE_CODES.get(self.node.nmt.state, 0)
                     try:
                         self._network.send_message(0x700 + self.config.node_id, bytes([state]))
                     except (can.CanError, RuntimeError) as err:
                         logger.warning("drive %d: heartbeat not sent: %s", self.node.id, err)
-            self._heartbeat_wake.wait(period_s if period_s > 0 else None)
+                    next_beat = max(next_beat + period_s, now)
+                self._check_consumer(now)
+                waits = []
+                if period_s > 0:
+                    waits.append(next_beat - now)
+                if self._consumer is not None and self._consumer_seen is not None:
+                    waits.append(self._consumer_seen + self._consumer[1] - now)
+            self._heartbeat_wake.wait(max(0.0, min(waits)) if waits else None)
             self._heartbeat_wake.clear()
 
     def _set_heartbeat(self, period_ms: int) -> None:
         self._heartbeat_period_s = period_ms / 1000.0
         self._heartbeat_wake.set()
 
+    def _set_consumer(self, value: int) -> None:
+        """0x1016:01 = producer node id << 16 | time in ms (0: off). The watch
+        starts with the first heartbeat received (CiA 301)."""
+        if self._consumer is not None:
+            self._network.unsubscribe(0x700 + self._consumer[0], self._on_consumer_heartbeat)
+        producer, time_ms = (value >> 16) & 0x7F, value & 0xFFFF
+        self._consumer = (producer, time_ms / 1000.0) if producer and time_ms else None
+        self._consumer_seen = None
+        if self._consumer is not None and self._started:
+            self._network.subscribe(0x700 + producer, self._on_consumer_heartbeat)
+        self._heartbeat_wake.set()
+
+    def _on_consumer_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        with self._lock:
+            self._consumer_seen = time.monotonic()
+            self._heartbeat_wake.set()
+
+    def _check_consumer(self, now: float) -> None:
+        if self._consumer is None or self._consumer_seen is None:
+            return
+        if now - self._consumer_seen > self._consumer[1]:
+            logger.warning("drive %d: heartbeat of node %d lost", self.node.id, self._consumer[0])
+            self._consumer_seen = None  # one event per loss; re-armed by the next heartbeat
+            if self._state not in (obj.State.FAULT, obj.State.FAULT_REACTION_ACTIVE):
+                self._enter_fault(obj.EMCY_CAN_HEARTBEAT)
+
     def _reset_application(self) -> None:
         self.node.data_store.clear()
         self._set_heartbeat(0)
+        self._set_consumer(0)
         self._state = obj.State.NOT_READY_TO_SWITCH_ON
         self._controlword = 0
         self._error_code = 0
@@ -508,6 +553,8 @@ class SimulatedEpos4:
                 self._reconfigure_pdos(override)
             elif index == obj.PRODUCER_HEARTBEAT_TIME:
                 self._set_heartbeat(int(od.decode_raw(data)))
+            elif index == obj.CONSUMER_HEARTBEAT_TIME and subindex == 1:
+                self._set_consumer(int(od.decode_raw(data)))
             elif index == obj.COB_ID_SYNC:
                 self._network.unsubscribe(self._sync_cob_id(), self._on_sync)
                 self._network.subscribe(int(od.decode_raw(data)) & 0x7FF, self._on_sync)
@@ -650,6 +697,7 @@ class SimulatedEpos4:
                     if 0x1000 <= index <= 0x1FFF:
                         del self.node.data_store[index]
                 self._set_heartbeat(0)
+                self._set_consumer(0)
                 self._reconfigure_pdos()
                 self.node.nmt.send_command(NMT_RESET_NODE)
                 self.node.nmt.send_command(0x80)

@@ -93,3 +93,30 @@ def test_service_process_sigterm_leaves_zero_amps_and_disabled(
         assert drive.actual_current_a == 0.0
     finally:
         drive.stop()
+
+
+def test_killed_service_process_makes_the_drive_fault_to_zero_amps(
+        processes: ProcessManager, can_server: LoopbackCanServer,
+        remote_network: canopen.Network, zenoh_router: str,
+        zenoh_session: zenoh.Session, rig_name: str) -> None:
+    drive = SimulatedEpos4(remote_network, SimulatedDriveConfig(node_id=4))
+    drive.start()
+    try:
+        motor = processes.python(
+            "-m", "services.motor", "--rig", rig_name, "--connect", zenoh_router,
+            *can_server.args, "--node-id", "4", name="motor")
+        key = keys.full_key(rig_name, keys.CURRENT_CMD)
+
+        def commanded() -> bool:
+            assert motor.alive, motor.output()
+            msg = CurrentCommand(stamp_ns=time.time_ns(), current_a=0.6, grip_force_n=2.0,
+                                 cause_stamp_ns=time.time_ns())
+            zenoh_session.put(key, encode(msg))
+            return abs(drive.actual_current_a - 0.6) < 0.01
+
+        wait_until(commanded, 20.0, 0.02, what="0.6 A on the drive")
+        motor.stop(signal.SIGKILL)  # no clean-up at all: the drive's watchdog acts
+        wait_until(lambda: drive.state == obj.State.FAULT, 5.0, what="heartbeat-loss fault")
+        assert drive.actual_current_a == 0.0
+    finally:
+        drive.stop()

@@ -279,3 +279,21 @@ def test_rig_inputs_show_in_the_objects(drive: SimulatedEpos4,
     assert node.sdo[obj.VELOCITY_ACTUAL_VALUE].raw == 60
     drive.position_counts = -12
     assert node.sdo[obj.POSITION_ACTUAL_VALUE].raw == -12
+
+
+def test_heartbeat_consumer_faults_when_the_producer_falls_silent(
+        drive: SimulatedEpos4, networks: Callable[[], canopen.Network]) -> None:
+    network = networks()
+    node = _remote(network)
+    node.sdo[obj.CONSUMER_HEARTBEAT_TIME][1].raw = (100 << 16) | 50  # node 100, 50 ms
+    _enable(node)
+    node.sdo[obj.TARGET_TORQUE].raw = 500
+    time.sleep(0.1)  # longer than the consumer time: no heartbeat seen yet, so no watch
+    assert drive.state == obj.State.OPERATION_ENABLED
+    for _ in range(5):  # a live producer keeps it enabled
+        network.send_message(0x700 + 100, bytes([5]))
+        time.sleep(0.02)  # the producer's heartbeat period
+    assert drive.state == obj.State.OPERATION_ENABLED
+    wait_until(lambda: drive.state == obj.State.FAULT, 2.0, what="fault on heartbeat loss")
+    assert node.sdo[obj.ERROR_CODE].raw == obj.EMCY_CAN_HEARTBEAT
+    assert drive.actual_current_a == 0.0
