@@ -41,7 +41,7 @@ class RecorderConfig:
     key_expr: str  # zenoh key expression, e.g. slipgrip/rig0/**
     chunk_size_bytes: int = DEFAULT_CHUNK_SIZE_BYTES
     chunk_age_s: float = 0.5  # a chunk older than this is written out
-    max_queue_bytes: int = 256 * 1024 * 1024  # backlog bound before messages are dropped
+    max_queue_bytes: int = 256 * 1024 * 1024  # backlog bound: beyond it, on_sample waits
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -121,7 +121,9 @@ class WriterThread:
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._queued_bytes = 0
         self._lock = threading.Lock()
+        self._space = threading.Condition(self._lock)
         self.dropped = 0
+        self.waits = 0  # times put() waited for the writer (backlog at its bound)
         self.written = 0
         self.error: str | None = None
         self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
@@ -130,11 +132,20 @@ class WriterThread:
         self._thread.start()
 
     def put(self, key: str, payload: bytes, log_time_ns: int, stamp_ns: int, seq: int) -> bool:
-        """Queue one message; False (and counted in ``dropped``) if the backlog
-        bound is reached or writing has failed."""
+        """Queue one message. When the backlog is at its bound, wait for the writer
+        (back-pressure: a simulation in lock-step slows down instead of losing data;
+        a live runtime's own queue absorbs the wait). False, and counted in
+        ``dropped``, once writing has failed."""
         size = len(payload)
-        with self._lock:
-            if self.error is not None or self._queued_bytes + size > self._max_queue_bytes:
+        with self._space:
+            while (
+                self.error is None
+                and self._queued_bytes > 0
+                and self._queued_bytes + size > self._max_queue_bytes
+            ):
+                self.waits += 1
+                self._space.wait(0.1)
+            if self.error is not None:
                 self.dropped += 1
                 return False
             self._queued_bytes += size
@@ -146,8 +157,9 @@ class WriterThread:
         return self._queued_bytes
 
     def _fail(self, err: Exception) -> None:
-        with self._lock:
+        with self._space:
             self.error = str(err)
+            self._space.notify_all()
         log.error("recording stopped: %s", err)
         self._on_error(str(err))
 
@@ -169,8 +181,9 @@ class WriterThread:
             try:
                 if item is not None:
                     key, payload, log_time_ns, stamp_ns, seq = item
-                    with self._lock:
+                    with self._space:
                         self._queued_bytes -= len(payload)
+                        self._space.notify_all()
                     writer.write(key, payload, log_time_ns, stamp_ns, seq)
                     self.written += 1
                     if chunk_started is None:
@@ -242,7 +255,8 @@ class Recorder:
         log.info("recording %s to %s", self.config.key_expr, self.config.path)
 
     def on_sample(self, full_key: str, payload: bytes, recv_ns: int) -> None:
-        """One sample: header fields, gap count, queue. Never blocks."""
+        """One sample: header fields, gap count, queue. Waits only while the
+        writer's backlog is at its bound (``max_queue_bytes``)."""
         try:
             seq, stamp_ns = read_header(payload)
         except ValueError as err:
@@ -268,10 +282,10 @@ class Recorder:
         self._rt.request_stop(1)
 
     def _report(self) -> None:
-        dropped = self._writer.dropped
+        dropped = getattr(self._rt, "dropped", 0)  # the runtime's queue, if it has one
         if dropped != self._reported_dropped:
             self._reported_dropped = dropped
-            self._rt.report_error(f"{dropped} messages dropped: writer backlog full")
+            self._rt.report_error(f"{dropped} samples dropped: the recorder fell behind")
         elif self.seq.total_gaps != self._reported_gaps:
             self._reported_gaps = self.seq.total_gaps
             self._rt.report_error(f"seq gaps: {self.gaps_text()}")
@@ -295,6 +309,7 @@ class Recorder:
             "rejected_headers": self.rejected,
             "error": self.error,
             "dropped": self._writer.dropped,
+            "backlog_waits": self._writer.waits,
             "written": self._writer.written,
             "queued_bytes": self._writer.queued_bytes,
             "path": self.config.path,
@@ -312,6 +327,7 @@ class Recorder:
             "recorder": {
                 **self.seq.as_metadata(),
                 "dropped": str(self._writer.dropped),
+                "backlog_waits": str(self._writer.waits),
                 "dropped_by_runtime": str(getattr(self._rt, "dropped", 0)),
                 "rejected_headers": str(self.rejected),
                 "start_ns": str(self._started_ns),

@@ -9,6 +9,7 @@ import json
 import os
 import signal
 import struct
+import threading
 import time
 
 import pytest
@@ -260,3 +261,53 @@ def test_recorder_reports_gaps_in_the_status_once_per_change(tmp_path):
     assert rt.errors == [f"seq gaps: {WRENCH} 2"]
     recorder.close()
     assert mcapio.read_metadata(tmp_path / "g.mcap")["recorder"][f"gaps/{WRENCH}"] == "2"
+
+
+class _SlowFile(io.RawIOBase):
+    """A file whose writes wait until ``release`` is set."""
+
+    def __init__(self) -> None:
+        self.release = threading.Event()
+        self.size = 0
+
+    def writable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        return self.size
+
+    def write(self, b) -> int:
+        self.release.wait()
+        self.size += len(b)
+        return len(b)
+
+
+def test_full_backlog_holds_the_producer_back_instead_of_dropping():
+    slow = _SlowFile()
+    slow.release.set()
+    # small chunks: the writer blocks on the file at its first chunk
+    writer = mcapio.RecordingWriter(io.BufferedWriter(slow, buffer_size=1024),
+                                    chunk_size_bytes=64 * 1024)
+    slow.release.clear()
+    thread = WriterThread(writer, chunk_age_s=0.05, max_queue_bytes=1 << 20, on_error=print)
+    thread.start()
+    payload = os.urandom(200_000)
+    done = threading.Event()
+
+    def produce() -> None:
+        for i in range(20):  # 4 MB through a 1 MiB backlog
+            assert thread.put(WRENCH, payload, i, i, i)
+        done.set()
+
+    producer = threading.Thread(target=produce)
+    producer.start()
+    wait_for(lambda: thread.waits > 0, 10, "the producer to wait for the writer")
+    assert not done.is_set()
+    slow.release.set()
+    producer.join(30)
+    assert done.is_set() and thread.dropped == 0
+    thread.stop({})
+    assert thread.written == 20
