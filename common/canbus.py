@@ -27,7 +27,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from types import TracebackType
 from typing import IO, Any
@@ -65,6 +65,10 @@ _CANOPEN_OBJECTS: tuple[tuple[str, int, bool], ...] = (
 )
 
 
+#: The CANopen IDs every node shares (NMT, SYNC): not a collision between two nodes.
+CANOPEN_BROADCAST_IDS = frozenset({0x000, 0x080})
+
+
 def canopen_cob_ids(node_id: int) -> dict[str, int]:
     """The COB-IDs a CANopen node uses in the predefined connection set.
 
@@ -91,24 +95,31 @@ def netcanoem_ids(base_id: int) -> dict[str, int]:
     return {f"opcode {opcode}": (base_id << 4) | opcode for opcode in range(16)}
 
 
-def check_id_collisions(named_id_sets: Mapping[str, Mapping[str, int]]) -> None:
+def check_id_collisions(
+    named_id_sets: Mapping[str, Mapping[str, int]], *, shared: Iterable[int] = ()
+) -> None:
     """Check that no CAN ID is used by two devices.
 
     ``named_id_sets`` maps a device name (``"force sensor base 0x7f"``) to
     ``{what: CAN ID}`` as returned by :func:`canopen_cob_ids` or
     :func:`netcanoem_ids`. IDs repeated inside one device are allowed (a
-    device may share an ID between two of its own objects).
+    device may share an ID between two of its own objects), and so are the IDs
+    in ``shared`` (pass ``CANOPEN_BROADCAST_IDS`` when checking two CANopen
+    nodes against each other: every node listens to NMT and SYNC).
 
     Raises :class:`~common.errors.ConfigError` naming every collision, each
     with both devices and both objects; ``ValueError`` for an ID outside
     0..0x7FF.
     """
+    allowed = frozenset(shared)
     owner: dict[int, tuple[str, str]] = {}
     collisions: list[str] = []
     for device, ids in named_id_sets.items():
         for what, can_id in ids.items():
             if not 0 <= can_id <= CAN_STD_ID_MAX:
                 raise ValueError(f"{device} {what}: CAN ID {can_id:#x} is not an 11-bit ID")
+            if can_id in allowed:
+                continue
             previous = owner.get(can_id)
             if previous is None:
                 owner[can_id] = (device, what)

@@ -139,8 +139,11 @@ class NetCanOemSensor:
     def _drain(self) -> None:
         # Frames already queued belong to no request of ours (late replies, other
         # devices): count them so they cannot pass for the next reply.
-        while (msg := self._bus.recv(0.0)) is not None:
-            self._classify_stray(msg)
+        try:
+            while (msg := self._bus.recv(0.0)) is not None:
+                self._classify_stray(msg)
+        except (can.CanError, OSError) as err:
+            raise DeviceError(f"F/T sensor: receive failed: {err}") from err
 
     def _transact(
         self, command: Command, *values: int, timeout_s: float | None = None
@@ -151,7 +154,7 @@ class NetCanOemSensor:
         self.counters.requests += 1
         try:
             self._bus.send(request)
-        except can.CanError as err:
+        except (can.CanError, OSError) as err:
             raise DeviceError(f"F/T sensor: cannot send {command.name}: {err}") from err
         expected = command.reply_opcodes
         replies: list[can.Message] = []
@@ -167,7 +170,7 @@ class NetCanOemSensor:
                 )
             try:
                 msg = self._bus.recv(remaining)
-            except can.CanError as err:
+            except (can.CanError, OSError) as err:  # the remote client raises socket errors
                 raise DeviceError(f"F/T sensor: receive failed: {err}") from err
             if msg is None:
                 continue

@@ -238,7 +238,7 @@ def status_word(*names: str) -> int:
 # --- calibration arithmetic ------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds numpy arrays: compared by identity
 class Calibration:
     """What the board reports about its active calibration, and the conversion.
 

@@ -215,6 +215,7 @@ class _Poller(threading.Thread):
         self._service = service
         self._stop_event = threading.Event()
         self.skipped_slots = 0
+        self.logged_bug = False
 
     def stop(self) -> None:
         self._stop_event.set()
@@ -238,7 +239,9 @@ class _Poller(threading.Thread):
                 self._deliver(partial(service._on_bus_error, str(err)))
                 self._stop_event.wait(0.1)  # a broken bus: do not spin
             except Exception as err:  # a bug must not stop the polling silently
-                log.exception("F/T poll failed")
+                if not self.logged_bug:
+                    self.logged_bug = True
+                    log.exception("F/T poll failed")
                 self._deliver(partial(service._on_bus_error, f"poll failed: {err!r}"))
                 self._stop_event.wait(0.1)
             else:

@@ -11,6 +11,7 @@ import can
 import pytest
 
 from common.canbus import (
+    CANOPEN_BROADCAST_IDS,
     CanSettings,
     LoopbackCanServer,
     add_can_args,
@@ -200,3 +201,14 @@ def test_socketcan_vcan0_round_trip() -> None:
         a.send(can.Message(arbitration_id=0x7F0, is_extended_id=False))
         msg = b.recv(1.0)
     assert msg is not None and msg.arbitration_id == 0x7F0
+
+
+def test_two_canopen_nodes_share_only_the_broadcast_ids() -> None:
+    nodes = {"drive 1": canopen_cob_ids(1), "drive 2": canopen_cob_ids(2)}
+    with pytest.raises(ConfigError, match="NMT"):
+        check_id_collisions(nodes)
+    check_id_collisions(nodes, shared=CANOPEN_BROADCAST_IDS)
+    with pytest.raises(ConfigError, match="heartbeat"):
+        check_id_collisions(
+            {"drive 1": canopen_cob_ids(1), "other": {"x": 0x701}}, shared=CANOPEN_BROADCAST_IDS
+        )

@@ -82,13 +82,15 @@ class Listener:
 
 
 @pytest.fixture
-def service_port() -> int:
+def listen_port() -> int:
     return find_free_port()
 
 
 @pytest.fixture
-def listener(service_port: int, rig_name: str) -> Iterator[Listener]:
-    with zenoh.open(loopback_config(connect=[f"tcp/127.0.0.1:{service_port}"])) as session:
+def listener(listen_port: int, rig_name: str) -> Iterator[Listener]:
+    """Listens; the service connects to it, so no sample is published before the
+    link is up."""
+    with zenoh.open(loopback_config(listen=[f"tcp/127.0.0.1:{listen_port}"])) as session:
         yield Listener(session, rig_name)
 
 
@@ -107,7 +109,7 @@ def start_service(
         "-m",
         "services.force",
         *server.args,
-        "--listen",
+        "--connect",
         f"tcp/127.0.0.1:{port}",
         "--rig",
         rig,
@@ -126,18 +128,18 @@ def wrench_vector(w: Wrench) -> np.ndarray:
 
 
 def test_published_wrench_equals_the_simulated_one(
-    processes: ProcessManager,
     can_server: LoopbackCanServer,
-    service_port: int,
+    processes: ProcessManager,
+    listen_port: int,
     rig_name: str,
     listener: Listener,
 ) -> None:
     force = ",".join(str(v) for v in LOAD[:3])
     torque = ",".join(str(v) for v in LOAD[3:])
     board = start_board(
-        processes, can_server, "--force-n", force, "--torque-nm", torque, "--load-after", "150"
+        processes, can_server, "--force-n", force, "--torque-nm", torque, "--load-after", "400"
     )
-    service = start_service(processes, can_server, service_port, rig_name, "--tare-samples", "100")
+    service = start_service(processes, can_server, listen_port, rig_name, "--tare-samples", "100")
 
     def loaded() -> list[Wrench]:
         return [w for w in listener.snapshot() if w.force_n[2] < -5.0][:100]
@@ -188,14 +190,14 @@ def test_published_wrench_equals_the_simulated_one(
 
 
 def test_status_bits_make_the_wrench_invalid_and_are_named(
-    processes: ProcessManager,
     can_server: LoopbackCanServer,
-    service_port: int,
+    processes: ProcessManager,
+    listen_port: int,
     rig_name: str,
     listener: Listener,
 ) -> None:
     board = start_board(processes, can_server, "--status", "0x8040")
-    service = start_service(processes, can_server, service_port, rig_name, "--tare-samples", "0")
+    service = start_service(processes, can_server, listen_port, rig_name, "--tare-samples", "0")
     wrenches = wait_until(listener.snapshot, 30.0, 0.05, "a wrench")
     assert not wrenches[0].valid
     assert wrenches[0].status == 0x8040
@@ -210,15 +212,15 @@ def test_status_bits_make_the_wrench_invalid_and_are_named(
 
 
 def test_missing_replies_become_a_fault_and_recover(
-    processes: ProcessManager,
     can_server: LoopbackCanServer,
-    service_port: int,
+    processes: ProcessManager,
+    listen_port: int,
     rig_name: str,
     listener: Listener,
 ) -> None:
     board = start_board(processes, can_server)
     service = start_service(
-        processes, can_server, service_port, rig_name, "--tare-samples", "10", "--fault-after", "5"
+        processes, can_server, listen_port, rig_name, "--tare-samples", "10", "--fault-after", "5"
     )
     wait_until(listener.snapshot, 30.0, 0.05, "a wrench")
     assert board.stop(signal.SIGTERM) == 0
@@ -245,10 +247,8 @@ def test_id_collision_with_the_drive_is_a_clear_error(processes: ProcessManager)
 
 
 def test_no_sensor_on_the_bus_fails_start_up(
-    processes: ProcessManager, can_server: LoopbackCanServer, service_port: int, rig_name: str
+    can_server: LoopbackCanServer, processes: ProcessManager, listen_port: int, rig_name: str
 ) -> None:
-    proc = start_service(
-        processes, can_server, service_port, rig_name, "--startup-timeout-ms", "50"
-    )
+    proc = start_service(processes, can_server, listen_port, rig_name, "--startup-timeout-ms", "50")
     assert proc.wait(30.0) == 1
     assert "read serial number: 0 of 1 replies within 50.0 ms" in proc.output()
