@@ -37,6 +37,7 @@ positions in px.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections.abc import Iterable
@@ -155,6 +156,7 @@ def _check_args(threshold: object, method: str, median_ksize: int, edge_band_px:
 # --------------------------------------------------------------------------- helpers
 
 
+@functools.cache
 def _kernel(size: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_RECT, (size, size))
 
@@ -164,14 +166,18 @@ def _plane_fit(grey: np.ndarray, mask: np.ndarray) -> tuple[float, float, float]
 
     Returns None with fewer than 10 pixels or a degenerate layout.
     """
-    iy, ix = np.nonzero(mask)
-    n = ix.size
-    if n < 10:
+    found = cv2.findNonZero(mask)  # x, y pairs; much faster than np.nonzero
+    if found is None:
         return None
+    points = np.asarray(found).reshape(-1, 2)
+    if len(points) < 10:
+        return None
+    ix, iy = points[:, 0], points[:, 1]
     v = grey[iy, ix].astype(np.float64)
     x = ix.astype(np.float64)
     y = iy.astype(np.float64)
-    mx, my, mv = x.mean(), y.mean(), v.mean()
+    n = len(points)
+    mx, my, mv = float(x.sum()) / n, float(y.sum()) / n, float(v.sum()) / n
     x -= mx
     y -= my
     v -= mv
@@ -412,7 +418,7 @@ def _analyze(
         inside = cv2.erode(filled, _kernel(3))
         dot_zone = np.zeros_like(filled)
         dot_zone[oy : oy + bh, ox : ox + bw] = sg.holes
-        dot_zone = cv2.dilate(dot_zone, _kernel(5)) & inside
+        dot_zone = cv2.bitwise_and(cv2.dilate(dot_zone, _kernel(5)), inside)
         fg_fit = _plane_fit(g, inner_ring & (1 - dot_zone))
         bg_fit = _plane_fit(g, outer_ring)
         if fg_fit is None or bg_fit is None:
@@ -420,23 +426,26 @@ def _analyze(
                 "contact_at_border", "no room around the contact to estimate the grey levels"
             )
         fits = (fg_fit, bg_fit)
-        fg = (fg_fit[0] + fg_fit[1] * xs[None, :] + fg_fit[2] * ys[:, None]).astype(np.float32)
-        bg = (bg_fit[0] + bg_fit[1] * xs[None, :] + bg_fit[2] * ys[:, None]).astype(np.float32)
-        span = fg - bg
-        lowest = float(span.min())
+        # Span C - B and background B are planes over the crop; the lowest
+        # span is at a corner.
+        s0, s1_, s2_ = (f - b for f, b in zip(fg_fit, bg_fit, strict=True))
+        lowest = min(s0 + s1_ * x_ + s2_ * y_ for x_ in (0, cw - 1) for y_ in (0, ch - 1))
         if lowest < min_contrast / 2:
             raise ContactImageError(
                 "no_contact", f"contact only {lowest:.1f} grey levels above the background"
             )
-        band = (outer - interior).astype(bool)
-        cov = interior.astype(np.float32)
-        cov[band] = (g[band] - bg[band]) / span[band]
-        cov[dot_zone.astype(bool)] = 1.0
+        xs32, ys32 = xs.astype(np.float32), ys.astype(np.float32)
+        span = (s0 + s1_ * xs32)[None, :] + (s2_ * ys32)[:, None]
+        bg = (bg_fit[0] + bg_fit[1] * xs32)[None, :] + (bg_fit[2] * ys32)[:, None]
+        band = (outer - interior).view(bool)
+        cov = np.where(band, (g - bg) / span, interior.astype(np.float32))
+        cov[dot_zone.view(bool)] = 1.0
 
         # Dot: centroid of the darkness around the hole, inside the contact.
         wx0, wy0 = max(0, hx - 2), max(0, hy - 2)
         wx1, wy1 = min(cw, hx + hw + 2), min(ch, hy + hh + 2)
-        dark = (fg[wy0:wy1, wx0:wx1] - g[wy0:wy1, wx0:wx1]) * inside[wy0:wy1, wx0:wx1]
+        fg_win = (fg_fit[0] + fg_fit[1] * xs[wx0:wx1])[None, :] + (fg_fit[2] * ys[wy0:wy1])[:, None]
+        dark = (fg_win - g[wy0:wy1, wx0:wx1]) * inside[wy0:wy1, wx0:wx1]
         total = float(dark.sum())
         if total > 0:
             dot_x = float(dark.sum(axis=0) @ xs[wx0:wx1]) / total
