@@ -102,6 +102,18 @@ def raw_image_of(fields: dict[str, Any], frame_id: str = "camera") -> dict[str, 
     }
 
 
+def _nullable_numbers(schema: Any) -> Any:
+    """The schema with every ``number`` also allowing null (NaN is written as null)."""
+    if isinstance(schema, dict):
+        out = {k: _nullable_numbers(v) for k, v in schema.items()}
+        if out.get("type") == "number":
+            out["type"] = ["number", "null"]
+        return out
+    if isinstance(schema, list):
+        return [_nullable_numbers(v) for v in schema]
+    return schema
+
+
 def schema_of(full_key: str) -> tuple[str, dict[str, Any]]:
     """(schema name, JSON schema) of a key as exported."""
     if is_frame_key(full_key):
@@ -109,7 +121,7 @@ def schema_of(full_key: str) -> tuple[str, dict[str, Any]]:
     cls = message_type_for_key(full_key)
     if cls is None:
         return "", GENERIC_JSON_SCHEMA
-    schema = json_schema_for(cls)
+    schema = _nullable_numbers(json_schema_for(cls))
     if full_key.endswith("/force/wrench"):
         schema["properties"]["tangential_force_n"] = {"type": "number"}
     return str(schema["title"]), schema

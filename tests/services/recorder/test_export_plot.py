@@ -107,3 +107,19 @@ def test_plot_cli_writes_a_png(recording, tmp_path):
     assert result.returncode == 0, result.stderr
     assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "f_g 40" in result.stdout
+
+
+def test_export_writes_nan_as_null_and_the_schema_allows_it(tmp_path):
+    src, out = tmp_path / "nan.mcap", tmp_path / "fox.mcap"
+    bad = h.slip(0, h.T0_NS, float("nan"))
+    bad.valid, bad.reason, bad.gamma = False, "no_contact", float("nan")
+    with mcapio.RecordingWriter(src) as writer:
+        writer.write_message(PREFIX + "estimator/slip", bad)
+    export.export_foxglove(src, out)
+    (msg,) = mcapio.iter_messages(out)
+    obj = json.loads(msg.payload)
+    assert obj["phi"] is None and obj["reason"] == "no_contact"
+    with open(out, "rb") as f:
+        summary = make_reader(f, validate_crcs=True).get_summary()
+    schema = json.loads(next(iter(summary.schemas.values())).data)
+    assert schema["properties"]["phi"]["type"] == ["number", "null"]
