@@ -46,6 +46,7 @@ from typing import Literal
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 
 from common.errors import ContactImageError
 
@@ -159,6 +160,14 @@ def _check_args(threshold: object, method: str, median_ksize: int, edge_band_px:
 @functools.cache
 def _kernel(size: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_RECT, (size, size))
+
+
+def _erode(mask: np.ndarray, size: int) -> npt.NDArray[np.uint8]:
+    return np.asarray(cv2.erode(mask, _kernel(size)), dtype=np.uint8)
+
+
+def _dilate(mask: np.ndarray, size: int) -> npt.NDArray[np.uint8]:
+    return np.asarray(cv2.dilate(mask, _kernel(size)), dtype=np.uint8)
 
 
 def _plane_fit(grey: np.ndarray, mask: np.ndarray) -> tuple[float, float, float] | None:
@@ -408,17 +417,17 @@ def _analyze(
         filled = np.zeros((ch, cw), dtype=np.uint8)
         filled[oy : oy + bh, ox : ox + bw] = sg.filled
         k = 2 * edge_band_px + 1
-        interior = cv2.erode(filled, _kernel(k))
-        outer = cv2.dilate(filled, _kernel(k))
-        inner_ring = interior - cv2.erode(interior, _kernel(5))
-        outer_ring = cv2.dilate(outer, _kernel(5)) - outer
+        interior = _erode(filled, k)
+        outer = _dilate(filled, k)
+        inner_ring = interior - _erode(interior, 5)
+        outer_ring = _dilate(outer, 5) - outer
         # The dot (and 2 px around it, its blurred edge) is contact, except on
         # the outermost pixel of the binary contact (a dot this close to the
         # edge is partly cut by it, and its grey levels cannot tell the two apart).
-        inside = cv2.erode(filled, _kernel(3))
+        inside = _erode(filled, 3)
         dot_zone = np.zeros_like(filled)
         dot_zone[oy : oy + bh, ox : ox + bw] = sg.holes
-        dot_zone = cv2.bitwise_and(cv2.dilate(dot_zone, _kernel(5)), inside)
+        dot_zone = _dilate(dot_zone, 5) & inside
         fg_fit = _plane_fit(g, inner_ring & (1 - dot_zone))
         bg_fit = _plane_fit(g, outer_ring)
         if fg_fit is None or bg_fit is None:
