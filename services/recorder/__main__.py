@@ -85,6 +85,7 @@ def file_metadata(args: argparse.Namespace, argv: list[str], key_expr: str) -> d
         "slipgrip": {
             "version": _version(),
             "command_line": shlex.join(["slipgrip", "record", *argv]),
+            "argv": shlex.join(sys.argv),
             "rig": args.rig,
             "keys": key_expr,
             "host": socket.gethostname(),
