@@ -128,14 +128,24 @@ def run(recorder: Recorder, rig: str, zconf: Any, *, duration_s: float | None = 
     """Run the recorder on a ZenohRuntime until SIGINT/SIGTERM (or ``duration_s``),
     then finish the file. Returns 0, or 1 if the file could not be written.
 
-    Like ``common.runtime.run_service``, with a deeper sample queue.
+    Like ``common.runtime.run_service``, with a deeper sample queue, and a first
+    signal that stops the service only after the samples already queued (a second
+    stops at once, a third exits).
     """
     rt = ZenohRuntime(SERVICE, rig, zconf, queue_size=QUEUE_SIZE)
 
+    signals = 0
+
     def on_signal(signum: int, frame: FrameType | None) -> None:
-        if rt.stop_requested:
-            os._exit(1)  # a second signal: the clean stop is stuck
-        rt.request_stop(0)
+        nonlocal signals
+        signals += 1
+        if signals == 1:
+            # behind the samples already received: they reach the file, then the stop
+            rt.call_soon(lambda: rt.request_stop(0))
+        elif signals == 2:
+            rt.request_stop(0)  # at once, leaving the queue
+        else:
+            os._exit(1)  # the clean stop is stuck
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     code = 0

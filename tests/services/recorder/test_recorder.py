@@ -44,7 +44,8 @@ def _start_recorder(procs, path, *extra: str):
     return proc, port
 
 
-def test_sigint_finishes_the_file_with_gaps_in_metadata(procs, session_to, tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_signal_finishes_the_file_with_gaps_in_metadata(procs, session_to, tmp_path, signum):
     path = tmp_path / "rec.mcap"
     proc, port = _start_recorder(procs, path)
     session = session_to(port)
@@ -68,7 +69,7 @@ def test_sigint_finishes_the_file_with_gaps_in_metadata(procs, session_to, tmp_p
              15, "the recorder to take every message")
     stats = _stats(session)
     assert stats["seq_gaps"] == {WRENCH: 3, FRAME: 0}
-    proc.signal(signal.SIGINT)
+    proc.signal(signum)
     assert proc.wait(15) == 0, proc.output()
 
     check = mcapio.check_file(path)  # every CRC, and the summary agrees
