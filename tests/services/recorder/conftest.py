@@ -1,23 +1,16 @@
-"""Fixtures of the recorder tests: free loopback ports, a zenoh session connected to
-a service process, service processes that are always stopped."""
+"""Fixtures of the recorder tests: free loopback ports, zenoh sessions connected to a
+service process; processes come from the shared ``processes`` fixture (tests/conftest.py)."""
 
 from __future__ import annotations
 
 import contextlib
 import json
-import os
-import signal
 import socket
-import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
-from pathlib import Path
 
 import pytest
 import zenoh
-
-REPO = Path(__file__).resolve().parents[3]
 
 
 def free_port() -> int:
@@ -48,58 +41,15 @@ def wait_for(cond: Callable[[], object], timeout_s: float, what: str) -> None:
         time.sleep(0.01)
 
 
-class Proc:
-    """A service process started by a test; ``stop()`` ends it (and is always called)."""
-
-    def __init__(self, argv: list[str], log_path: Path) -> None:
-        self.argv = argv
-        self.log_path = log_path
-        self._log = open(log_path, "wb")  # noqa: SIM115 -- closed in stop()
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.popen = subprocess.Popen(
-            [sys.executable, *argv], cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT,
-            env=env,
-        )
-
-    @property
-    def pid(self) -> int:
-        return self.popen.pid
-
-    def signal(self, signum: int) -> None:
-        if self.popen.poll() is None:
-            self.popen.send_signal(signum)
-
-    def wait(self, timeout_s: float) -> int:
-        return self.popen.wait(timeout=timeout_s)
-
-    def output(self) -> str:
-        self._log.flush()
-        return self.log_path.read_text(errors="replace")
-
-    def stop(self) -> None:
-        if self.popen.poll() is None:
-            self.popen.send_signal(signal.SIGTERM)
-            try:
-                self.popen.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.popen.kill()
-                self.popen.wait(timeout=10)
-        self._log.close()
-
-
 @pytest.fixture
-def procs(tmp_path: Path) -> Iterator[Callable[..., Proc]]:
-    """Start processes with ``procs(argv)``; every one is stopped at the end."""
-    started: list[Proc] = []
+def procs(processes):
+    """``procs(argv, name)``: ``python ARGV`` through the shared ``processes`` fixture,
+    which fails a test that leaves one running."""
 
-    def start(argv: list[str], name: str = "proc") -> Proc:
-        proc = Proc(argv, tmp_path / f"{name}-{len(started)}.log")
-        started.append(proc)
-        return proc
+    def start(argv: list[str], name: str = "proc"):
+        return processes.python(*argv, name=name)
 
-    yield start
-    for proc in started:
-        proc.stop()
+    return start
 
 
 @pytest.fixture

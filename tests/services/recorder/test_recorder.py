@@ -69,7 +69,7 @@ def test_signal_finishes_the_file_with_gaps_in_metadata(procs, session_to, tmp_p
              15, "the recorder to take every message")
     stats = _stats(session)
     assert stats["seq_gaps"] == {WRENCH: 3, FRAME: 0}
-    proc.signal(signum)
+    proc.popen.send_signal(signum)
     assert proc.wait(15) == 0, proc.output()
 
     check = mcapio.check_file(path)  # every CRC, and the summary agrees
@@ -112,7 +112,7 @@ def test_sigkill_keeps_every_chunk_older_than_the_age_bound(procs, session_to, t
     wait_for(lambda: on_disk() == 200, 15, "the aged chunk to reach the file")
     for i in range(200, 260):  # in the open chunk when the kill comes
         pub.put(m.encode(h.wrench(i, t0 + i)))
-    proc.signal(signal.SIGKILL)
+    proc.popen.send_signal(signal.SIGKILL)
     assert proc.wait(10) == -signal.SIGKILL
 
     assert not mcapio.is_complete(path)

@@ -102,7 +102,7 @@ def test_replay_key_filter_and_remap(procs, listener, recording):
 def test_replay_loop_runs_until_sigint(procs, listener, recording):
     proc = _replay(procs, listener, recording, "--rate", "20", "--loop", "--keys", SLIP)
     wait_for(lambda: len(listener.got()) >= 50, 60, "two and a half passes of 20 messages")
-    proc.signal(signal.SIGINT)
+    proc.popen.send_signal(signal.SIGINT)
     assert proc.wait(30) == 0, proc.output()
     seqs = [m.decode(p, m.SlipEstimate).seq for _, p in listener.got()]
     assert seqs[:50] == [i % 20 for i in range(50)]

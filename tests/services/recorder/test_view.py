@@ -37,7 +37,7 @@ def _connect(port: int) -> WebSocketClient:
 
 def test_websocket_client_subscribes_and_receives_a_frame(procs, session_to):
     zport, wport = free_port(), free_port()
-    procs(["-m", "services.recorder.view", "--listen", f"tcp/127.0.0.1:{zport}",
+    view = procs(["-m", "services.recorder.view", "--listen", f"tcp/127.0.0.1:{zport}",
            "--port", str(wport), "--image-rate-hz", "100"], name="view")
     session = session_to(zport)
     frame_pub = session.declare_publisher(FRAME)
@@ -84,6 +84,7 @@ def test_websocket_client_subscribes_and_receives_a_frame(procs, session_to):
         stop.set()
         publisher.join(5)
         client.close()
+    assert view.stop() == 0, view.output()
     frame_channel = next(c for c in channels.values() if c["topic"] == "/" + FRAME)
     assert frame_channel["schemaName"] == "foxglove.RawImage"
     # the frame arrives with the overlay: rgb8, the pixels of the contact inside
