@@ -47,6 +47,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="motor revolutions per pinion revolution (default 1)")
     g.add_argument("--pinion-radius-m", type=float, default=0.01,
                    help="pinion pitch radius for position/velocity in m (default 0.01)")
+    g.add_argument("--watchdog-ms", type=int, default=500,
+                   help="the drive faults to 0 A when the master's heartbeat is silent this "
+                   "long (heartbeat consumer 0x1016; 0: off; default 500)")
+    g.add_argument("--master-node-id", type=int, default=127,
+                   help="node id of the master's own heartbeat 0x700+id (default 127)")
     g.add_argument("--simulated-drive", action="store_true",
                    help="also run a simulated EPOS4 in this process on the same CAN bus")
     return parser
@@ -65,7 +70,8 @@ def main(argv: list[str] | None = None) -> int:
             node_id=args.node_id, rate_hz=args.rate_hz, max_current_a=args.max_current_a,
             torque_constant_nm_per_a=args.torque_constant_nm_per_a,
             counts_per_rev=args.counts_per_rev, gear_ratio=args.gear_ratio,
-            pinion_radius_m=args.pinion_radius_m)
+            pinion_radius_m=args.pinion_radius_m, watchdog_ms=args.watchdog_ms,
+            master_node_id=args.master_node_id)
         settings = MotorSettings(command_timeout_s=args.command_timeout_ms / 1000.0,
                                  on_timeout=args.on_timeout, hold_on_exit=args.hold_on_exit)
     except ConfigError as err:
