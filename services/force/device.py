@@ -142,8 +142,8 @@ class NetCanOemSensor:
         try:
             while (msg := self._bus.recv(0.0)) is not None:
                 self._classify_stray(msg)
-        except (can.CanError, OSError) as err:
-            raise DeviceError(f"F/T sensor: receive failed: {err}") from err
+        except Exception as err:  # any backend's failure (CanError, OSError, WebsocketClosed)
+            raise DeviceError(f"F/T sensor: receive failed: {err!r}") from err
 
     def _transact(
         self, command: Command, *values: int, timeout_s: float | None = None
@@ -154,8 +154,8 @@ class NetCanOemSensor:
         self.counters.requests += 1
         try:
             self._bus.send(request)
-        except (can.CanError, OSError) as err:
-            raise DeviceError(f"F/T sensor: cannot send {command.name}: {err}") from err
+        except Exception as err:  # any backend's failure (CanError, OSError, WebsocketClosed)
+            raise DeviceError(f"F/T sensor: cannot send {command.name}: {err!r}") from err
         expected = command.reply_opcodes
         replies: list[can.Message] = []
         deadline = time.monotonic() + timeout
@@ -170,8 +170,8 @@ class NetCanOemSensor:
                 )
             try:
                 msg = self._bus.recv(remaining)
-            except (can.CanError, OSError) as err:  # the remote client raises socket errors
-                raise DeviceError(f"F/T sensor: receive failed: {err}") from err
+            except Exception as err:  # any backend's failure (CanError, OSError, WebsocketClosed)
+                raise DeviceError(f"F/T sensor: receive failed: {err!r}") from err
             if msg is None:
                 continue
             if (

@@ -315,8 +315,11 @@ class ForceService:
         if self.sensor is not None:
             self.sensor.close()
         if self._own_bus and self._bus is not None:
-            self._bus.shutdown()
-            self._bus = None
+            bus, self._bus = self._bus, None
+            try:
+                bus.shutdown()
+            except Exception as err:  # a dead connection cannot be closed cleanly
+                log.warning("closing the CAN bus failed: %r", err)
 
     # --- on the service thread ----------------------------------------------------
 
@@ -364,15 +367,19 @@ class ForceService:
         )
         st.published += 1
 
-    def _on_missed(self) -> None:
+    def _enter_fault(self, text: str) -> None:
         assert self._rt is not None
+        if not self._in_fault:
+            self._in_fault = True
+            self.stats.faults += 1
+        self._rt.report_error(text)
+
+    def _on_missed(self) -> None:
         self.stats.polls += 1
         self.stats.missed += 1
         self._missed_run += 1
         if self._missed_run >= self.settings.fault_after and not self._in_fault:
-            self._in_fault = True
-            self.stats.faults += 1
-            self._rt.report_error(
+            self._enter_fault(
                 f"F/T sensor fault: no reply to {self._missed_run} polls in a row "
                 f"(timeout {self.settings.timeout_ms} ms, base ID {self.settings.base_id:#x})"
             )
@@ -384,9 +391,9 @@ class ForceService:
         self._rt.report_error(f"F/T sensor: {text}")
 
     def _on_bus_error(self, text: str) -> None:
-        assert self._rt is not None
+        # The bus itself failed (send/receive raised): a fault at once, retried.
         self.stats.bus_errors += 1
-        self._rt.report_error(text)
+        self._enter_fault(text)
 
     def _on_skipped(self, slots: int) -> None:
         self.stats.skipped_slots += slots

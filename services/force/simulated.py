@@ -263,11 +263,14 @@ class SimulatedNetCanOem:
         self._run()
 
     def _run(self) -> None:
+        failures = 0
         while not self._stop.is_set():
             try:
                 msg = self._bus.recv(0.1)
-            except can.CanError as err:
-                log.warning("simulated board: receive failed: %s", err)
+            except Exception as err:  # any backend's failure (CanError, OSError, WebsocketClosed)
+                failures += 1
+                level = logging.WARNING if failures == 1 else logging.DEBUG
+                log.log(level, "simulated board: receive failed (%s so far): %s", failures, err)
                 if self._stop.wait(0.1):
                     break
                 continue
@@ -276,8 +279,8 @@ class SimulatedNetCanOem:
             for reply in self.handle(msg):
                 try:
                     self._bus.send(reply)
-                except can.CanError as err:
-                    log.warning("simulated board: send failed: %s", err)
+                except Exception as err:  # as above
+                    log.warning("simulated board: send failed: %r", err)
 
     def stop(self) -> None:
         """Stop answering and join the thread (the bus stays open: the caller owns it)."""
@@ -390,7 +393,10 @@ def main(argv: list[str] | None = None) -> int:
         )
         board.run_forever()
     finally:
-        bus.shutdown()
+        try:
+            bus.shutdown()
+        except Exception as err:  # a dead connection cannot be closed cleanly
+            log.warning("closing the CAN bus failed: %r", err)
     return 0
 
 

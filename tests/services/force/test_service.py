@@ -252,3 +252,22 @@ def test_no_sensor_on_the_bus_fails_start_up(
     proc = start_service(processes, can_server, listen_port, rig_name, "--startup-timeout-ms", "50")
     assert proc.wait(30.0) == 1
     assert "read serial number: 0 of 1 replies within 50.0 ms" in proc.output()
+
+
+def test_losing_the_bus_is_a_fault_not_a_crash(
+    can_server: LoopbackCanServer,
+    processes: ProcessManager,
+    listen_port: int,
+    rig_name: str,
+    listener: Listener,
+) -> None:
+    board = start_board(processes, can_server)
+    service = start_service(processes, can_server, listen_port, rig_name, "--tare-samples", "10")
+    wait_until(listener.snapshot, 30.0, 0.05, "a wrench")
+    can_server.stop()
+    wait_until(lambda: "receive failed" in listener.last_error(), 10.0, 0.05, "the bus fault")
+    stats = listener.query("force/stats")
+    assert stats["in_fault"] and stats["bus_errors"] >= 1 and stats["faults"] == 1
+    assert service.alive and board.alive
+    assert service.stop() == 0
+    assert board.stop() == 0
