@@ -1,0 +1,147 @@
+"""``slipgrip estimate IN.mcap -o OUT.mcap``: the estimator over a recording, offline.
+
+The recorded frames and wrench are fed, in the order and at the times they
+were received (MCAP log time), to the same EstimatorService on the in-process
+runtime, as fast as it goes. With the settings the live estimator had, it
+reproduces the live estimates bit for bit; with others, it shows what a
+changed estimator would have said about a real experiment. The output holds
+the new estimates on ``estimator/slip`` (``--remap`` to put them elsewhere) and
+optionally a CSV.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+
+from common import keys
+from common.config import add_rig_args, rig_settings
+from common.errors import ConfigError, MessageError, SlipgripError
+from common.inprocess import InProcessBus
+from common.messages import SlipEstimate, decode, encode
+from services.estimator.service import EstimatorService, add_estimator_args, estimator_settings
+from services.recorder.mcapio import RecordingError, RecordingWriter, iter_messages
+
+log = logging.getLogger(__name__)
+
+CSV_FIELDS = (
+    "stamp_ns", "frame_seq", "valid", "reason", "phi", "gamma", "alpha", "contact_radius_m",
+    "ex", "ey", "displacement_m", "tangential_force_n", "normal_force_n", "wrench_skew_ns",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="slipgrip estimate", description=__doc__.splitlines()[0])
+    p.add_argument("input", metavar="IN.mcap", help="a recording with camera/frame and force/wrench")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.mcap", help="the estimates")
+    p.add_argument("--csv", default=None, metavar="FILE.csv", help="the estimates as CSV too")
+    p.add_argument("--rig", default=None, help="the rig to read (default: the first one in the file)")
+    p.add_argument("--remap", default=keys.SLIP, metavar="KEY",
+                   help="key of the output estimates, relative to the rig (%(default)s)")
+    p.add_argument("--config", default=None, metavar="rig.toml", help="finger and camera settings")
+    add_rig_args(p)
+    add_estimator_args(p)
+    return p
+
+
+def run_offline(
+    input_path: str, output_path: str, args: argparse.Namespace, *, progress: bool = True
+) -> tuple[list[SlipEstimate], float, float]:
+    """Estimate over a recording; returns (estimates, recording seconds, wall seconds)."""
+    settings = estimator_settings(args, rig_settings(args))
+    rig = args.rig
+    inputs = []
+    for m in iter_messages(input_path):
+        try:
+            msg_rig, rest = keys.split_key(m.key)
+        except ValueError:
+            continue
+        if rest not in (keys.FRAME, keys.WRENCH):
+            continue
+        if rig is None:
+            rig = msg_rig
+        if msg_rig == rig:
+            inputs.append((m.log_time_ns, rest, m.payload))
+    if not any(k == keys.FRAME for _, k, _ in inputs):
+        raise ConfigError(f"{input_path}: no {keys.FRAME} messages{f' for rig {rig}' if rig else ''}")
+    assert rig is not None
+    estimates: list[SlipEstimate] = []
+    wall0 = time.monotonic()
+    out_key = keys.full_key(rig, args.remap)
+    with InProcessBus(start_ns=inputs[0][0] - 1) as bus:
+        bus.add(EstimatorService(settings), rig=rig)
+        probe = bus.runtime("offline-probe", rig=rig)
+        probe.subscribe(keys.SLIP, SlipEstimate, estimates.append)
+        feeder = bus.runtime("offline-feeder", rig=rig)
+        step = max(len(inputs) // 20, 1)
+        for i, (log_time_ns, rest, payload) in enumerate(inputs):
+            bus.run_until(max(log_time_ns, bus.now_ns))
+            feeder.publish_raw(keys.full_key(rig, rest), payload)
+            if progress and i % step == 0:
+                sys.stderr.write(f"\r[estimate] {100 * i / len(inputs):5.1f} %  {len(estimates)} estimates")
+                sys.stderr.flush()
+        bus.run_for(settings.max_wait_ms * 1e-3 * 2 + 0.01)  # let the last frames time out
+    wall_s = time.monotonic() - wall0
+    if progress:
+        sys.stderr.write(f"\r[estimate] 100.0 %  {len(estimates)} estimates\n")
+    duration_s = (inputs[-1][0] - inputs[0][0]) * 1e-9
+    writer = RecordingWriter(output_path, metadata={
+        "slipgrip.estimate": {"input": str(input_path), "rig": rig, "command": " ".join(sys.argv)},
+    })
+    try:
+        for est in estimates:
+            writer.write(out_key, encode(est), est.stamp_ns, est.stamp_ns, est.seq)
+    finally:
+        writer.close()
+    if args.csv:
+        _write_csv(Path(args.csv), estimates)
+    return estimates, duration_s, wall_s
+
+
+def _write_csv(path: Path, estimates: list[SlipEstimate]) -> None:
+    with path.open("w", newline="") as handle:
+        w = csv.writer(handle)
+        w.writerow(CSV_FIELDS)
+        for e in estimates:
+            w.writerow([
+                e.stamp_ns, e.frame_seq, int(e.valid), e.reason or "", e.phi, e.gamma, e.alpha,
+                e.contact_radius_m, e.eccentricity[0], e.eccentricity[1], e.displacement_m,
+                e.tangential_force_n, e.normal_force_n, e.wrench_skew_ns,
+            ])
+
+
+def live_estimates(path: str, rig: str | None = None) -> list[bytes]:
+    """The payloads of the estimates recorded live, in log-time order (for comparison)."""
+    out = []
+    for m in iter_messages(path):
+        try:
+            msg_rig, rest = keys.split_key(m.key)
+        except ValueError:
+            continue
+        if rest == keys.SLIP and (rig is None or msg_rig == rig):
+            try:
+                decode(m.payload, SlipEstimate)
+            except MessageError:
+                continue
+            out.append(m.payload)
+    return out
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        estimates, duration_s, wall_s = run_offline(args.input, args.output, args)
+    except (ConfigError, RecordingError, SlipgripError) as err:
+        print(f"slipgrip estimate: {err}", file=sys.stderr)
+        return 2
+    valid = sum(1 for e in estimates if e.valid)
+    speed = duration_s / wall_s if wall_s > 0 else math.inf
+    print(f"{len(estimates)} estimates ({valid} valid) over {duration_s:.1f} s of recording "
+          f"in {wall_s:.2f} s ({speed:.0f}x real time) -> {args.output}")
+    return 0
