@@ -59,6 +59,15 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+# The dot's centroid: the darkness in the hole's box plus this margin, then
+# re-centred twice through a round aperture of the hole's half-size plus
+# _DOT_APERTURE_PX (its rim a one-pixel ramp, so the estimate moves smoothly).
+# A square window truncates a blurred dot unevenly (0.1 px at blur sigma 1.5);
+# the aperture also halves the noise of the far corners.
+_DOT_PAD_PX = 4
+_DOT_APERTURE_PX = 2.0
+_DOT_ITERATIONS = 2
+
 Method = Literal["binary", "subpixel"]
 METHODS: tuple[str, ...] = ("binary", "subpixel")
 
@@ -451,14 +460,27 @@ def _analyze(
         cov[dot_zone.view(bool)] = 1.0
 
         # Dot: centroid of the darkness around the hole, inside the contact.
-        wx0, wy0 = max(0, hx - 2), max(0, hy - 2)
-        wx1, wy1 = min(cw, hx + hw + 2), min(ch, hy + hh + 2)
+        pad = _DOT_PAD_PX
+        wx0, wy0 = max(0, hx - pad), max(0, hy - pad)
+        wx1, wy1 = min(cw, hx + hw + pad), min(ch, hy + hh + pad)
         fg_win = (fg_fit[0] + fg_fit[1] * xs[wx0:wx1])[None, :] + (fg_fit[2] * ys[wy0:wy1])[:, None]
         dark = (fg_win - g[wy0:wy1, wx0:wx1]) * inside[wy0:wy1, wx0:wx1]
+        wxs, wys = xs[wx0:wx1], ys[wy0:wy1]
         total = float(dark.sum())
         if total > 0:
-            dot_x = float(dark.sum(axis=0) @ xs[wx0:wx1]) / total
-            dot_y = float(dark.sum(axis=1) @ ys[wy0:wy1]) / total
+            dot_x = float(dark.sum(axis=0) @ wxs) / total
+            dot_y = float(dark.sum(axis=1) @ wys) / total
+            aperture_px = max(hw, hh) / 2.0 + _DOT_APERTURE_PX
+            for _ in range(_DOT_ITERATIONS):
+                # Approximate pixel coverage of the aperture: 1 inside, a linear
+                # ramp one pixel wide across its rim, smooth in the centre.
+                dist = np.sqrt(((wxs - dot_x) ** 2)[None, :] + ((wys - dot_y) ** 2)[:, None])
+                weighted = dark * np.clip(aperture_px + 0.5 - dist, 0.0, 1.0)
+                total = float(weighted.sum())
+                if total <= 0:
+                    break
+                dot_x = float(weighted.sum(axis=0) @ wxs) / total
+                dot_y = float(weighted.sum(axis=1) @ wys) / total
         fr = np.clip(xs + 0.5 - dot_x, 0.0, 1.0)
         fd = np.clip(ys + 0.5 - dot_y, 0.0, 1.0)
 
