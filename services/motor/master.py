@@ -175,7 +175,9 @@ class Epos4Master:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._started = False
+        self._configuring = False
         self.cycle_count = 0
+        self.send_errors = 0
         self.last_error: str | None = None
         # Filled from the drive in start().
         self.rated_torque_nm = 0.0
@@ -187,27 +189,19 @@ class Epos4Master:
     # --- start-up ----------------------------------------------------------------------
     def start(self, enable: bool = True) -> None:
         """Configure the drive and start SYNC; with ``enable``, bring it to operation
-        enabled (on failure the master is closed again: 0 A, disabled)."""
+        enabled (on failure the master is closed again: 0 A, disabled).
+
+        Raises DeviceTimeoutError (no SDO answer), DeviceFaultError (fault that
+        does not clear) or DeviceError (anything else the drive refuses)."""
         self._network.add_node(self.node)
         self.node.emcy.add_callback(self._on_emcy)
+        self.node.tpdo[1].add_callback(self._on_tpdo1)
+        self.node.tpdo[2].add_callback(self._on_tpdo2)
         try:
-            self.node.nmt.state = "PRE-OPERATIONAL"
-            self._check_device()
-            self._read_motor_data()
-            self._configure()
-            self.node.nmt.state = "OPERATIONAL"
-        except SdoCommunicationError as err:
+            self._set_up_drive()
+        except DeviceError:
             self._detach()
-            raise DeviceTimeoutError(
-                f"EPOS4 node {self.config.node_id} did not answer by SDO ({err}); check the "
-                "power, --node-id, --can-interface/--can-channel and the bitrate") from err
-        except SdoAbortedError as err:
-            self._detach()
-            raise DeviceError(f"EPOS4 node {self.config.node_id} refused the set-up: {err}"
-                              ) from err
-        except can.CanError as err:
-            self._detach()
-            raise DeviceError(f"CAN error during the EPOS4 set-up: {err}") from err
+            raise
         self._started = True
         self._stop.clear()
         self._thread = threading.Thread(target=self._cycle, name="epos4-sync", daemon=True)
@@ -219,6 +213,24 @@ class Epos4Master:
         except DeviceError:
             self.close()
             raise
+
+    def _set_up_drive(self) -> None:
+        """Steps 1 to 4 of the module docstring, then NMT operational."""
+        try:
+            self.node.nmt.state = "PRE-OPERATIONAL"
+            self._check_device()
+            self._read_motor_data()
+            self._configure()
+            self.node.nmt.state = "OPERATIONAL"
+        except SdoCommunicationError as err:
+            raise DeviceTimeoutError(
+                f"EPOS4 node {self.config.node_id} did not answer by SDO ({err}); check the "
+                "power, --node-id, --can-interface/--can-channel and the bitrate") from err
+        except SdoAbortedError as err:
+            raise DeviceError(f"EPOS4 node {self.config.node_id} refused the set-up: {err}"
+                              ) from err
+        except can.CanError as err:
+            raise DeviceError(f"CAN error during the EPOS4 set-up: {err}") from err
 
     def _check_device(self) -> None:
         device_type = self.node.sdo[obj.DEVICE_TYPE].raw
@@ -281,8 +293,6 @@ class Epos4Master:
                 for index, subindex in layout or []:
                     pdo.add_variable(index, subindex)
                 pdo.save()
-        node.tpdo[1].add_callback(self._on_tpdo1)
-        node.tpdo[2].add_callback(self._on_tpdo2)
 
     def _set_watchdog(self, time_ms: int) -> None:
         value = (self.config.master_node_id << 16) | time_ms if time_ms else 0
@@ -299,7 +309,10 @@ class Epos4Master:
             self._setpoint_a = 0.0
             self._deadline = None
         deadline = time.monotonic() + self.config.state_timeout_s
-        if not self._wait(lambda: self._tpdo1_count > 0, deadline):
+        with self._lock:
+            seen = self._tpdo1_count
+        # A statusword from now on, not one from before (the drive may have rebooted).
+        if not self._wait(lambda: self._tpdo1_count > seen, deadline):
             raise DeviceTimeoutError("no statusword TPDO from the drive; is SYNC reaching it?")
         fault_resets = 0
         while True:
@@ -412,7 +425,23 @@ class Epos4Master:
         logger.info("EPOS4 node %d: 0 A, switch on disabled", self.config.node_id)
 
     def fault_reset(self) -> None:
-        """Clear a fault (or quick stop) and re-enable at 0 A; raises like ``enable``."""
+        """Clear a fault (or quick stop) and re-enable at 0 A; raises like ``enable``.
+
+        When the drive has gone silent (it rebooted and lost its PDO set-up, or
+        was power-cycled) the whole set-up is done again first."""
+        with self._lock:
+            self._setpoint_a = 0.0
+            self._deadline = None
+            self._controlword = obj.CW_DISABLE_VOLTAGE
+        if self.feedback.stale:
+            logger.info("EPOS4 node %d silent: setting it up again", self.config.node_id)
+            with self._lock:
+                self._configuring = True
+            try:
+                self._set_up_drive()
+            finally:
+                with self._lock:
+                    self._configuring = False
         self.enable()
 
     # --- set-points --------------------------------------------------------------------
@@ -460,21 +489,29 @@ class Epos4Master:
                 current_a = self._effective_setpoint(now)
                 if controlword != obj.CW_ENABLE_OPERATION:
                     current_a = 0.0
+                configuring = self._configuring
             permille = self.permille_for(current_a)
             try:
-                rpdo[obj.CONTROLWORD].raw = controlword
-                rpdo[obj.TARGET_TORQUE].raw = permille
-                rpdo.transmit()
-                self._network.sync.transmit()
-                self._sent_permille = permille
-                self.cycle_count += 1
+                if not configuring:  # the PDO maps are being rebuilt otherwise
+                    rpdo[obj.CONTROLWORD].raw = controlword
+                    rpdo[obj.TARGET_TORQUE].raw = permille
+                    rpdo.transmit()
+                    self._network.sync.transmit()
+                    self._sent_permille = permille
+                    self.cycle_count += 1
                 if heartbeat_s > 0 and now >= next_heartbeat:
                     self._network.send_message(0x700 + self.config.master_node_id,
                                                bytes([NMT_OPERATIONAL]))
                     next_heartbeat = max(next_heartbeat + heartbeat_s, now)
-            except (can.CanError, RuntimeError) as err:
-                self.last_error = f"CAN send failed: {err}"
-                logger.warning("EPOS4 cycle: %s", self.last_error)
+            except Exception as err:  # noqa: BLE001 -- the cycle must outlive a bad bus
+                # (python-can-remote raises its own types; canopen re-raises the
+                # notifier's). Without SYNC and our heartbeat the drive's watchdog
+                # takes it to 0 A; we keep trying in case the bus comes back.
+                self.send_errors += 1
+                self.last_error = f"CAN send failed: {type(err).__name__}: {err}"
+                if self.send_errors in (1, 10) or self.send_errors % 1000 == 0:
+                    logger.warning("EPOS4 cycle (%d errors): %s", self.send_errors,
+                                   self.last_error)
             with self._changed:
                 self._changed.notify_all()  # let waiters re-check staleness
             next_t += period

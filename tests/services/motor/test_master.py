@@ -213,3 +213,21 @@ def test_config_is_validated() -> None:
         MasterConfig(node_id=200)
     with pytest.raises(ConfigError, match="max_current_a"):
         MasterConfig(max_current_a=-1)
+
+
+def test_fault_reset_sets_a_rebooted_drive_up_again(
+        master: Epos4Master, drive: SimulatedEpos4,
+        networks: Callable[[], canopen.Network]) -> None:
+    master.set_current(1.0)
+    wait_until(lambda: drive.target_current_a > 0.9, 2.0, what="current on")
+    networks().nmt.send_command(129)  # someone resets the drive: PDO set-up lost
+    wait_until(lambda: drive.state == obj.State.SWITCH_ON_DISABLED, 2.0, what="reboot")
+    fb = wait_until(lambda: master.feedback.stale and master.feedback, 2.0, what="stale")
+    assert fb.fault == "no feedback from the drive"
+    master.fault_reset()
+    assert drive.state == obj.State.OPERATION_ENABLED
+    assert drive.mode == obj.Mode.CYCLIC_SYNC_TORQUE
+    assert drive.target_current_a == 0.0
+    master.set_current(0.5)
+    wait_until(lambda: abs(drive.target_current_a - 0.5) < 0.005, 2.0, what="0.5 A")
+    assert master.send_errors == 0
