@@ -35,7 +35,7 @@ from common.vision import Template, analyze_contact, eccentricity
 
 NOISE_SIGMA = 2.0
 TEMPLATE_FRAMES = 10
-TRIALS = 24
+TRIALS = 40
 METHODS = ("binary", "subpixel")
 SEED = 20261213
 

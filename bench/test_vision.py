@@ -4,7 +4,8 @@ For 320x240 and 640x480 mono8 frames (contact radius 45 and 90 px, noise sigma 2
 the contact offset by a varying load), each method: >= 1000 frames of
 analyze_contact + eccentricity against a registered template + estimate_slip.
 Prints the median, the 99th percentile and the frame rate the median allows, and
-the analysis alone. Run: ``.venv/bin/python -m pytest -s -m bench bench/test_vision.py``.
+the analysis alone. OpenCV is held to one thread (``cv2.setNumThreads(1)``) so
+the figures are for one core. Run: ``.venv/bin/python -m pytest -s -m bench bench/test_vision.py``.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from __future__ import annotations
 import math
 import time
 
+import cv2
 import numpy as np
 import pytest
 
@@ -62,18 +64,23 @@ def test_analysis_speed(size: tuple[int, int, float], method: str) -> None:
     )
     total, analysis = [], []
     valid = 0
-    for i in range(FRAMES + WARMUP):
-        img = frames[i % POOL]
-        t0 = time.perf_counter_ns()
-        m = analyze_contact(img, method=method)  # type: ignore[arg-type]
-        t1 = time.perf_counter_ns()
-        ex, ey = tmpl.eccentricity(m)
-        res = estimate_slip(ex, ey, m.contact_radius_px / PIXELS_PER_M, 1.0, FINGER)
-        t2 = time.perf_counter_ns()
-        if i >= WARMUP:
-            analysis.append(t1 - t0)
-            total.append(t2 - t0)
-            valid += res.valid
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        for i in range(FRAMES + WARMUP):
+            img = frames[i % POOL]
+            t0 = time.perf_counter_ns()
+            m = analyze_contact(img, method=method)  # type: ignore[arg-type]
+            t1 = time.perf_counter_ns()
+            ex, ey = tmpl.eccentricity(m)
+            res = estimate_slip(ex, ey, m.contact_radius_px / PIXELS_PER_M, 1.0, FINGER)
+            t2 = time.perf_counter_ns()
+            if i >= WARMUP:
+                analysis.append(t1 - t0)
+                total.append(t2 - t0)
+                valid += res.valid
+    finally:
+        cv2.setNumThreads(threads)
     tot = np.asarray(total) / 1e6
     ana = np.asarray(analysis) / 1e6
     med = float(np.median(tot))
