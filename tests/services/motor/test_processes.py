@@ -120,3 +120,17 @@ def test_killed_service_process_makes_the_drive_fault_to_zero_amps(
         assert drive.actual_current_a == 0.0
     finally:
         drive.stop()
+
+
+def test_service_without_a_drive_exits_1_with_a_hint(processes: ProcessManager,
+                                                     rig_name: str) -> None:
+    motor = processes.python("-m", "services.motor", "--rig", rig_name, "--can-interface",
+                             "virtual", "--can-channel", f"nodrive-{rig_name}", name="motor")
+    assert motor.wait(timeout_s=30.0) == 1
+    assert "did not answer by SDO" in motor.output()
+
+
+def test_bad_flag_exits_2(processes: ProcessManager) -> None:
+    motor = processes.python("-m", "services.motor", "--rate-hz", "0", name="motor")
+    assert motor.wait(timeout_s=30.0) == 2
+    assert "rate_hz" in motor.output()
