@@ -5,7 +5,8 @@
 1. NMT pre-operational; the device type (0x1000) must say CiA 402;
 2. motor data by SDO: rated torque 0x6076, nominal current 0x3001:01, output
    current limit 0x3001:02, torque constant 0x3001:05;
-3. modes of operation 0x6060 = 10 (CST), communication cycle period 0x1006,
+3. modes of operation 0x6060 = 10 (CST), communication cycle period 0x1006 and
+   interpolation time period 0x60C2 (the SYNC period),
    producer heartbeat 0x1017, heartbeat consumer 0x1016:01 on the master's own
    heartbeat (the drive faults to 0 A if the master dies);
 4. PDOs by SDO: RPDO1 = controlword 0x6040 + target torque 0x6071 (sync),
@@ -274,6 +275,14 @@ class Epos4Master:
         node.sdo[obj.TARGET_TORQUE].raw = 0
         node.sdo[obj.MODES_OF_OPERATION].raw = obj.Mode.CYCLIC_SYNC_TORQUE
         node.sdo[obj.COMMUNICATION_CYCLE_PERIOD].raw = round(self.config.period_s * 1e6)
+        period_ms = self.config.period_s * 1e3
+        if 1 <= period_ms <= 255 and period_ms == round(period_ms):
+            ip = node.sdo[obj.INTERPOLATION_TIME_PERIOD]
+            ip[obj.INTERPOLATION_TIME_VALUE_SUB].raw = round(period_ms)
+            ip[obj.INTERPOLATION_TIME_INDEX_SUB].raw = -3
+        else:
+            logger.warning("SYNC period %.3f ms is not a whole number of ms: interpolation "
+                           "time period 0x60C2 left as it is", period_ms)
         node.sdo[obj.PRODUCER_HEARTBEAT_TIME].raw = self.config.heartbeat_ms
         self._set_watchdog(self.config.watchdog_ms)
         layouts: dict[tuple[str, int], list[tuple[int, int]]] = {

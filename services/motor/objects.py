@@ -103,6 +103,9 @@ MAX_TORQUE = 0x6072  # per mille of 0x6076
 MOTOR_RATED_TORQUE = 0x6076  # uNm (EPOS4, see module docstring)
 TORQUE_ACTUAL_VALUE = 0x6077  # per mille of 0x6076
 SUPPORTED_DRIVE_MODES = 0x6502
+INTERPOLATION_TIME_PERIOD = 0x60C2  # 01 value, 02 index: period = value * 10^index s
+INTERPOLATION_TIME_VALUE_SUB = 0x01
+INTERPOLATION_TIME_INDEX_SUB = 0x02
 
 PDO_COUNT = 4
 PDO_DISABLED = 1 << 31  # COB-ID bit 31: PDO not valid
@@ -408,6 +411,15 @@ def _table() -> tuple[Entry, ...]:
         Entry(TORQUE_ACTUAL_VALUE, 0, "Torque actual value", I16, "ro", None, pdo=True),
         Entry(SUPPORTED_DRIVE_MODES, 0, "Supported drive modes", U32, "ro",
               SUPPORTED_MODES_BITS),
+    ]
+    ip = "Interpolation time period"
+    e += [
+        Entry(INTERPOLATION_TIME_PERIOD, 0, "Highest sub-index supported", U8, "const", 2,
+              record=ip),
+        Entry(INTERPOLATION_TIME_PERIOD, INTERPOLATION_TIME_VALUE_SUB,
+              "Interpolation time period value", U8, "rw", 1, record=ip),
+        Entry(INTERPOLATION_TIME_PERIOD, INTERPOLATION_TIME_INDEX_SUB,
+              "Interpolation time index", I8, "rw", -3, record=ip),
     ]
     return tuple(e)
 

@@ -231,3 +231,16 @@ def test_fault_reset_sets_a_rebooted_drive_up_again(
     master.set_current(0.5)
     wait_until(lambda: abs(drive.target_current_a - 0.5) < 0.005, 2.0, what="0.5 A")
     assert master.send_errors == 0
+
+
+def test_cycle_periods_written_to_the_drive(drive: SimulatedEpos4,
+                                            make_master: Callable[..., Epos4Master],
+                                            networks: Callable[[], canopen.Network]) -> None:
+    master = make_master(rate_hz=50)
+    master.start()
+    probe = canopen.RemoteNode(1, master.node.object_dictionary)
+    networks().add_node(probe)
+    assert probe.sdo[obj.COMMUNICATION_CYCLE_PERIOD].raw == 20000
+    assert probe.sdo[obj.INTERPOLATION_TIME_PERIOD][1].raw == 20
+    assert probe.sdo[obj.INTERPOLATION_TIME_PERIOD][2].raw == -3
+    assert probe.sdo[obj.CONSUMER_HEARTBEAT_TIME][1].raw == (127 << 16) | 500
