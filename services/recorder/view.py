@@ -18,6 +18,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from common.errors import DeviceError
 from services.recorder import foxglove_json
 
 log = logging.getLogger(__name__)
@@ -86,13 +87,19 @@ class ViewService:
         self.skipped_bad = 0
 
     def attach(self, rt: Any) -> None:
-        """Start the WebSocket server and subscribe. Raises OSError if the port is taken."""
+        """Start the WebSocket server and subscribe. Raises DeviceError if the port is taken."""
         import foxglove
 
         self._context = foxglove.Context()
-        self._server = foxglove.start_server(
-            name=f"slipgrip {rt.rig}", host=self.host, port=self.port, context=self._context
-        )
+        try:
+            self._server = foxglove.start_server(
+                name=f"slipgrip {rt.rig}", host=self.host, port=self.port, context=self._context
+            )
+        except RuntimeError as err:  # FoxgloveError: bind failed
+            raise DeviceError(
+                f"cannot serve Foxglove on {self.host}:{self.port}: {err}; "
+                "is another `slipgrip view` running? try --port"
+            ) from err
         self.port = self._server.port
         log.info("Foxglove WebSocket server on ws://%s:%s relaying %s",
                  self.host, self.port, self.key_expr)

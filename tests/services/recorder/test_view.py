@@ -62,20 +62,32 @@ def test_websocket_client_subscribes_and_receives_a_frame(procs, session_to):
         subscribed: dict[int, str] = {}
         got: dict[str, bytes] = {}
         deadline = time.monotonic() + 30
+        wanted = ("/" + FRAME, "/" + WRENCH)
+
+        def subscribe(channel_ids: list[int]) -> None:
+            new = []
+            for channel_id in channel_ids:
+                sub_id = len(subscribed) + 1
+                subscribed[sub_id] = channels[channel_id]["topic"]
+                new.append({"id": sub_id, "channelId": channel_id})
+            client.send(json.dumps({"op": "subscribe", "subscriptions": new}).encode())
+            last_subscribe[0] = time.monotonic()
+
+        last_subscribe = [time.monotonic()]
         while len(got) < 2 and time.monotonic() < deadline:
             opcode, data = client.recv()
             if opcode == TEXT:
                 msg = json.loads(data)
                 if msg.get("op") == "advertise":
-                    new = []
                     for ch in msg["channels"]:
                         channels[ch["id"]] = ch
-                        if ch["topic"] in ("/" + FRAME, "/" + WRENCH) and ch["id"] not in subscribed.values():
-                            sub_id = len(subscribed) + 1
-                            subscribed[sub_id] = ch["topic"]
-                            new.append({"id": sub_id, "channelId": ch["id"]})
-                    if new:
-                        client.send(json.dumps({"op": "subscribe", "subscriptions": new}).encode())
+                    subscribe([ch["id"] for ch in msg["channels"] if ch["topic"] in wanted])
+            missing = [cid for cid, ch in channels.items()
+                       if ch["topic"] in wanted and ch["topic"] not in got]
+            if missing and time.monotonic() - last_subscribe[0] > 3.0:
+                # foxglove-sdk can refuse a subscribe that races the channel's
+                # advertisement ("unknown channel"): ask again, as the app would
+                subscribe(missing)
             elif opcode == BINARY and data[0] == 1:  # message data
                 sub_id, log_time = struct.unpack_from("<IQ", data, 1)
                 got.setdefault(subscribed[sub_id], data[13:])
@@ -103,3 +115,16 @@ def test_overlay_leaves_an_image_without_contact_alone():
     blank = render_contact(width=64, height=48, radius_px=0)
     same, encoding = overlay_contact(blank)
     assert encoding == "mono8" and same is blank
+
+
+def test_port_in_use_is_a_clear_error_and_exit_1(procs):
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        view = procs(["-m", "services.recorder.view", "--listen", f"tcp/127.0.0.1:{free_port()}",
+                      "--port", str(port)], name="view")
+        assert view.wait(30) == 1
+    assert "is another `slipgrip view` running?" in view.output()
