@@ -26,9 +26,13 @@ Two methods:
   both fitted as planes (so an illumination gradient is tolerated) to the
   contact interior and to a ring just outside the band. Noise is not clipped,
   so it averages out instead of biasing the area. The dot is the centroid of
-  the darkness C - I around the hole, and a pixel straddling a dividing line
-  is split in proportion (pixel squares, dividing lines axis-aligned, so the
-  split is separable in x and y).
+  the darkness C - I around the hole, re-centred through a round aperture, and
+  a pixel straddling a dividing line is split in proportion (pixel squares,
+  dividing lines axis-aligned, so the split is separable in x and y).
+
+For speed the contact is first located on the image shrunk by 2, and the
+paper's steps then run on a crop around it (see ``docs/vision.md``, which also
+has the measured accuracy and speed of both methods).
 
 Pixel convention: pixel (column i, row j) is the unit square centred on
 (x, y) = (i, j), as in OpenCV and ``common.render``. Areas are in px^2,
