@@ -20,6 +20,7 @@ import numpy as np
 
 from common.errors import DeviceError
 from services.recorder import foxglove_json
+from services.recorder.mcapio import key_filter
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +102,17 @@ class ViewService:
                 "is another `slipgrip view` running? try --port"
             ) from err
         self.port = self._server.port
+        # the contract's keys get their channels now, so a client that connects
+        # finds them in its first advertisement (a channel made while a client is
+        # connected can race that client's subscribe)
+        from common import keys
+
+        relayed = key_filter(self.key_expr)
+        for key in (keys.FRAME, keys.WRENCH, keys.SLIP, keys.GRIP, keys.CURRENT_CMD,
+                    keys.MOTOR_STATE, keys.SIM_TRUTH, keys.ESTOP):
+            full = keys.full_key(rt.rig, key)
+            if relayed(full):
+                self._channel(full)
         log.info("Foxglove WebSocket server on ws://%s:%s relaying %s",
                  self.host, self.port, self.key_expr)
         rt.subscribe_raw(self.key_expr, self.on_sample)
