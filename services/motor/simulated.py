@@ -118,7 +118,11 @@ class SimulatedEpos4:
     off the bus. Raises ValueError for bad settings.
     """
 
-    def __init__(self, network: canopen.Network, config: SimulatedDriveConfig | None = None):
+    def __init__(self, network: canopen.Network, config: SimulatedDriveConfig | None = None,
+                 clock: Callable[[], float] = time.monotonic):
+        # ``clock`` [s] drives the current loop and the state timers (a simulated
+        # rig on a simulated clock may pass its own); the heartbeats stay in real time.
+        self._clock = clock
         self.config = config or SimulatedDriveConfig()
         self._network = network
         self._lock = threading.RLock()
@@ -140,10 +144,10 @@ class SimulatedEpos4:
         self._controlword = 0
         self._error_code = 0
         self._fault_persistent = False
-        self._state_since = time.monotonic()
+        self._state_since = self._clock()
         # current loop: i(t) = target + (i0 - target) * exp(-(t - t0) / tau)
         self._i0_a = 0.0
-        self._t0 = time.monotonic()
+        self._t0 = self._clock()
         self._target_a = 0.0
         self._position_counts = 0
         self._velocity_rpm = 0.0
@@ -286,7 +290,7 @@ class SimulatedEpos4:
     def actual_current_a(self) -> float:
         """The motor current now [A], from the first-order current loop."""
         with self._lock:
-            return self._current_at(time.monotonic())
+            return self._current_at(self._clock())
 
     @property
     def target_current_a(self) -> float:
@@ -364,7 +368,7 @@ class SimulatedEpos4:
         if state != self._state:
             logger.debug("drive %d: %s -> %s", self.node.id, self._state.name, state.name)
         self._state = state
-        self._state_since = time.monotonic()
+        self._state_since = self._clock()
         if state not in obj.POWERED_STATES:
             # Power stage off: the winding current dies within microseconds.
             self._i0_a = 0.0
@@ -382,7 +386,7 @@ class SimulatedEpos4:
 
     def _settled(self) -> bool:
         """The fault reaction or quick stop is over: the current has decayed."""
-        return time.monotonic() - self._state_since >= 5 * self._tau_s
+        return self._clock() - self._state_since >= 5 * self._tau_s
 
     def _advance(self) -> None:
         """Automatic transitions that depend on time (fault reaction, quick stop)."""
@@ -465,7 +469,7 @@ class SimulatedEpos4:
         return self._target_a + (self._i0_a - self._target_a) * math.exp(-dt / self._tau_s)
 
     def _retarget(self, target_a: float) -> None:
-        now = time.monotonic()
+        now = self._clock()
         if target_a == self._target_a:
             return
         self._i0_a = self._current_at(now)
@@ -503,7 +507,7 @@ class SimulatedEpos4:
 
     def _live(self, index: int, subindex: int) -> int | None:
         """Process values computed on read; None for stored objects."""
-        now = time.monotonic()
+        now = self._clock()
         if index == obj.STATUSWORD:
             self._advance()
             word = obj.STATE_BITS[self._state] | obj.Sw.REMOTE

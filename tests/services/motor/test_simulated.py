@@ -6,6 +6,7 @@ CiA 301/402 rather than against our own reading of it."""
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 
@@ -297,3 +298,28 @@ def test_heartbeat_consumer_faults_when_the_producer_falls_silent(
     wait_until(lambda: drive.state == obj.State.FAULT, 2.0, what="fault on heartbeat loss")
     assert node.sdo[obj.ERROR_CODE].raw == obj.EMCY_CAN_HEARTBEAT
     assert drive.actual_current_a == 0.0
+
+
+def test_current_loop_on_an_injected_clock_is_exactly_first_order(
+        networks: Callable[[], canopen.Network]) -> None:
+    now = [100.0]
+    tau_s = 0.004
+    sim = SimulatedEpos4(networks(), SimulatedDriveConfig(current_time_constant_s=tau_s),
+                         clock=lambda: now[0])
+    sim.start()
+    try:
+        node = _remote(networks())
+        _enable(node)
+        node.sdo[obj.TARGET_TORQUE].raw = 1000
+        target = sim.target_current_a
+        assert target == pytest.approx(sim.config.nominal_current_a)
+        assert sim.actual_current_a == 0.0
+        for k in (1, 2, 3):
+            now[0] += tau_s
+            assert sim.actual_current_a == pytest.approx(target * (1 - math.exp(-k)))
+        node.sdo[obj.TARGET_TORQUE].raw = 0  # from 1 - e^-3 of the target down to 0
+        start = sim.actual_current_a
+        now[0] += tau_s
+        assert sim.actual_current_a == pytest.approx(start * math.exp(-1))
+    finally:
+        sim.stop()
