@@ -50,6 +50,8 @@ class GripController:
         max_current_a: float = 1.0,
         stale_after_ns: int = 100_000_000,
         mu_prior: float | None = 0.3,
+        load_lead_s: float = 0.0,
+        load_rate_filter_s: float = 0.02,
     ) -> None:
         if not settings.min_grip_force_n <= initial_grip_force_n <= settings.max_grip_force_n:
             raise ConfigError(
@@ -62,8 +64,15 @@ class GripController:
             raise ConfigError(f"stale_after_ns = {stale_after_ns!r}: must be > 0")
         if mu_prior is not None and not 0 < mu_prior <= 5:
             raise ConfigError(f"mu_prior = {mu_prior!r}: must be in (0, 5]")
+        if not 0 <= load_lead_s <= 1.0:
+            raise ConfigError(f"load_lead_s = {load_lead_s!r}: must be in [0, 1] s")
+        if not 0 < load_rate_filter_s <= 1.0:
+            raise ConfigError(f"load_rate_filter_s = {load_rate_filter_s!r}: must be in (0, 1] s")
         self.settings = settings
         self.mu_prior = mu_prior
+        self.load_lead_s = load_lead_s
+        self.load_rate_filter_s = load_rate_filter_s
+        self.load_rate_n_per_s = 0.0
         self.initial_grip_force_n = initial_grip_force_n
         self.load_n: float | None = None
         self.friction = FrictionEstimator(min(settings.gain * settings.phi_target, 1.0), prior=mu_prior)
@@ -138,13 +147,21 @@ class GripController:
         or before any friction is known and no prior is set)."""
         if not math.isfinite(tangential_force_n):
             return None
-        self.load_n = tangential_force_n
         previous, self._last_load_stamp_ns = self._last_load_stamp_ns, stamp_ns
-        if self.settings.law != "feedforward" or previous is None or stamp_ns <= previous:
+        previous_load, self.load_n = self.load_n, tangential_force_n
+        if previous is None or previous_load is None or stamp_ns <= previous:
             return None
-        target = self._feedforward_target_n(tangential_force_n)
+        dt_s = (stamp_ns - previous) * 1e-9
+        # first-order filtered load rate, for the lead: grip ahead of a rising load by
+        # the actuator's lag, never release ahead of a falling one
+        raw_rate = (tangential_force_n - previous_load) / dt_s
+        w = dt_s / (self.load_rate_filter_s + dt_s)
+        self.load_rate_n_per_s += w * (raw_rate - self.load_rate_n_per_s)
+        if self.settings.law != "feedforward":
+            return None
+        predicted = tangential_force_n + self.load_lead_s * max(self.load_rate_n_per_s, 0.0)
+        target = self._feedforward_target_n(predicted)
         if target is None:
             return None
-        self.grip_force_n = limit_grip_force(target, self.grip_force_n, (stamp_ns - previous) * 1e-9,
-                                             self.settings)
+        self.grip_force_n = limit_grip_force(target, self.grip_force_n, dt_s, self.settings)
         return Decision(self.grip_force_n, self.current_a(), True, None, self.mu_hat)

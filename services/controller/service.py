@@ -34,6 +34,7 @@ class ControllerSettings:
     stale_after_ms: float = 100.0
     startup_period_s: float = 0.05
     mu_prior: float | None = 0.3
+    load_lead_ms: float = 0.0
 
 
 class ControllerService:
@@ -50,6 +51,7 @@ class ControllerService:
             max_current_a=settings.max_current_a,
             stale_after_ns=int(settings.stale_after_ms * 1e6),
             mu_prior=settings.mu_prior,
+            load_lead_s=settings.load_lead_ms * 1e-3,
         )
         self.rt: Runtime | None = None
         self.last_wrench: Wrench | None = None
@@ -132,6 +134,9 @@ def add_controller_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--mu-prior", type=float, default=0.3,
                    help="feedforward: the lowest friction expected, used until mu is estimated "
                         "(a safe bound, not knowledge of mu; %(default)s)")
+    g.add_argument("--load-lead-ms", type=float, default=0.0,
+                   help="feedforward: grip ahead of a rising load by this much (set it to the "
+                        "actuator's lag, about 30 ms on the simulated rig; %(default)s)")
     g.add_argument("--stale-after-ms", type=float, default=100.0,
                    help="an estimate older than this holds the grip (%(default)s ms, 3 frames at 30 fps)")
     m = parser.add_argument_group("transmission (grip force -> motor current)")
@@ -167,4 +172,5 @@ def controller_settings(args: argparse.Namespace) -> ControllerSettings:
         max_current_a=args.max_current_a,
         stale_after_ms=args.stale_after_ms,
         mu_prior=args.mu_prior,
+        load_lead_ms=args.load_lead_ms,
     )

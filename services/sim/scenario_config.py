@@ -53,6 +53,25 @@ class Scenario:
         return self.controller.control.phi_target
 
 
+def sine_profile(
+    mean_n: float, amplitude_n: float, period_s: float, start_s: float, end_s: float, rise_s: float = 0.5
+) -> LoadProfile:
+    """A load rising to ``mean_n`` over ``rise_s`` from ``start_s``, then
+    mean + amplitude sin(2 pi t / period) until ``end_s``, as 40 points a period."""
+    if not (period_s > 0 and 0 <= amplitude_n <= mean_n and end_s > start_s + rise_s):
+        raise ConfigError(
+            f"sine load: need period > 0, 0 <= amplitude <= mean and end > start + rise "
+            f"(got period {period_s}, amplitude {amplitude_n}, mean {mean_n}, {start_s}..{end_s} s)"
+        )
+    points = [(0.0, 0.0), (start_s, 0.0), (start_s + rise_s, mean_n)]
+    t0 = start_s + rise_s
+    n = int((end_s - t0) / period_s * 40)
+    for i in range(1, n + 1):
+        t = t0 + i * period_s / 40
+        points.append((t, mean_n + amplitude_n * math.sin(2 * math.pi * (t - t0) / period_s)))
+    return LoadProfile(tuple(points))
+
+
 def scenario_names() -> list[str]:
     return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
 
@@ -97,9 +116,19 @@ def load_scenario(name_or_file: str, overrides: argparse.Namespace | None = None
     mu = float(o.get("mu") or rig_t.get("mu", 0.3))
     model = RigModel(finger=true_finger, mu=mu, mu_kinetic=rig_t.get("mu_kinetic"))
     profile_text = o.get("load_profile") or load_t.get("profile")
-    if not profile_text:
-        raise ConfigError(f"scenario {path}: [load] profile is missing")
-    load = LoadProfile.parse(str(profile_text))
+    if profile_text:
+        load = LoadProfile.parse(str(profile_text))
+    elif "sine_amplitude_n" in load_t:
+        load = sine_profile(
+            mean_n=float(load_t.get("sine_mean_n", 0.0)),
+            amplitude_n=float(load_t["sine_amplitude_n"]),
+            period_s=float(load_t.get("sine_period_s", 2.0)),
+            start_s=float(load_t.get("start_s", 0.0)),
+            end_s=float(load_t.get("end_s", doc.get("duration_s", 20.0))),
+            rise_s=float(load_t.get("rise_s", 0.5)),
+        )
+    else:
+        raise ConfigError(f"scenario {path}: [load] needs a profile or sine_amplitude_n")
     camera = CameraSettings(
         fps=float(cam_t.get("fps", 25.0)),
         pixels_per_m=float(cam_t.get("pixels_per_m", 3500.0)),
@@ -130,6 +159,7 @@ def load_scenario(name_or_file: str, overrides: argparse.Namespace | None = None
         initial_grip_force_n=float(ctl_t.get("initial_grip_force_n", initial)),
         max_current_a=float(ctl_t.get("max_current_a", 1.5)),
         mu_prior=float(ctl_t.get("mu_prior", 0.3)),
+        load_lead_ms=float(ctl_t.get("load_lead_ms", 0.0)),
     )
     est_finger = Finger(
         youngs_modulus_pa=float(o.get("estimator_youngs_modulus_pa") or est_t.get("youngs_modulus_pa", nominal.youngs_modulus_pa)),
