@@ -6,6 +6,8 @@ thread decompresses ahead into a bounded queue, so the publishing thread only
 sleeps and publishes; times are absolute from the start of a pass, so sleep
 errors do not add up. With ``--loop`` the recording starts again right after
 its last message, until SIGINT/SIGTERM. A progress line goes to stderr.
+``motor/current_cmd`` is left out unless ``--allow-commands``: a replay onto a
+live rig must not drive its motor by surprise.
 
 Replaying ``camera/frame`` and ``force/wrench`` into a running estimator is how
 a changed estimator is tried on a real experiment:
@@ -36,6 +38,9 @@ from services.recorder.mcapio import (
 log = logging.getLogger(__name__)
 
 SERVICE = "replay"
+# Keys that move hardware: a replay onto a live rig must not drive its motor
+# unless asked to (--allow-commands).
+COMMAND_SUFFIXES = ("/motor/current_cmd",)
 LINGER_S = 0.3  # after the last message, before the session closes
 _END = object()
 
@@ -76,6 +81,7 @@ class ReplaySettings:
     start_offset_s: float = 0.0
     remaps: list[tuple[str, str]] = field(default_factory=list)
     prefetch_s: float = 2.0  # how far ahead of the publisher the reader decompresses
+    allow_commands: bool = False  # replay motor/current_cmd too (drives a real motor!)
 
     def __post_init__(self) -> None:
         if not 1e-3 <= self.rate <= 1e4:
@@ -84,11 +90,16 @@ class ReplaySettings:
             raise ValueError(f"--start-offset {self.start_offset_s}: must be >= 0 s")
 
     def wanted(self) -> Callable[[str], bool]:
-        """Predicate on recorded (not remapped) keys."""
+        """Predicate on recorded (not remapped) keys: ``keys`` (all when empty),
+        without motor commands unless ``allow_commands``."""
         filters = [key_filter(expr) for expr in self.keys]
-        if not filters:
-            return lambda key: True
-        return lambda key: any(f(key) for f in filters)
+
+        def wanted(key: str) -> bool:
+            if not self.allow_commands and key.endswith(COMMAND_SUFFIXES):
+                return False
+            return not filters or any(f(key) for f in filters)
+
+        return wanted
 
 
 def schedule(settings: ReplaySettings) -> Iterator[tuple[int, RecordedMessage]]:
@@ -319,6 +330,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="skip the first S seconds of the recording",
     )
     parser.add_argument(
+        "--allow-commands", action="store_true",
+        help="replay motor/current_cmd too (left out by default: it drives a real motor)",
+    )
+    parser.add_argument(
         "--remap", action="append", default=[], metavar="OLD=NEW",
         help="publish keys under prefix OLD under NEW instead, e.g. slipgrip/rig0=slipgrip/sim1",
     )
@@ -407,7 +422,7 @@ def main(argv: list[str]) -> int:
         remaps = [parse_remap(text) for text in args.remap]
         settings = ReplaySettings(
             path=str(recording_path(args.file)), rate=args.rate, loop=args.loop, keys=args.keys,
-            start_offset_s=args.start_offset, remaps=remaps,
+            start_offset_s=args.start_offset, remaps=remaps, allow_commands=args.allow_commands,
         )
         for expr in settings.keys:
             key_filter(expr)  # a malformed expression fails here, not on the thread

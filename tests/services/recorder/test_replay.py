@@ -130,6 +130,19 @@ def test_schedule_divides_log_time_by_rate(recording):
     assert late[0][0] == 0 and late[0][1].log_time_ns >= h.T0_NS + 250_000_000 + 1_000_000
 
 
+def test_motor_commands_are_left_out_unless_allowed(tmp_path):
+    path = tmp_path / "cmd.mcap"
+    cmd_key = "slipgrip/rig0/motor/current_cmd"
+    with mcapio.RecordingWriter(path) as writer:
+        writer.write_message(WRENCH, h.wrench(0, h.T0_NS))
+        writer.write_message(cmd_key, m.CurrentCommand(seq=0, stamp_ns=h.T0_NS + 1, current_a=0.5,
+                                                       grip_force_n=3.0, cause_stamp_ns=h.T0_NS))
+    keys_default = [msg.key for _, msg in schedule(ReplaySettings(path=str(path)))]
+    assert keys_default == [WRENCH]
+    allowed = ReplaySettings(path=str(path), allow_commands=True)
+    assert [msg.key for _, msg in schedule(allowed)] == [WRENCH, cmd_key]
+
+
 def test_remap_replaces_whole_chunks_only():
     rules = [parse_remap("slipgrip/rig0=slipgrip/rig1")]
     assert remap_key("slipgrip/rig0/force/wrench", rules) == "slipgrip/rig1/force/wrench"
