@@ -120,7 +120,7 @@ def render_contact(
         offset_px: (dx, dy) of the contact centre from the dot, pixels.
         dot_px: dot centre (x, y) in pixels; default the image centre.
         dot_radius_px: dot radius in pixels (>= 0; 0 renders no dot). With the
-            analyser's 5 x 5 median the dot needs a radius of about 3 px or more.
+            analyser's 5 x 5 median the dot needs a radius of 2.5 px or more.
         contact_level, background_level, dot_level: grey levels (0-255).
         blur_sigma_px: Gaussian blur (optics), pixels; 0 for none.
         noise_sigma: standard deviation of additive Gaussian noise, grey levels.

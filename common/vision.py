@@ -533,7 +533,8 @@ def analyze_contact(
         method: "subpixel" (grey-level edge coverage, grey-weighted dot,
             fractional quadrant split) or "binary" (the paper's pixel counting).
         median_ksize: median filter size (odd; 1 for none). The dot must survive
-            it: with 5 x 5 it needs a radius of about 3 px or more.
+            it: with 5 x 5 it needs a radius of 2.5 px or more (measured: 2.2 px
+            fails one frame in five, 2.4 px one in 200).
         edge_band_px: half-width of the band around the binary edge in which
             the sub-pixel method reads coverage from grey levels (cover the blur).
         min_contrast: with "auto", the least span of grey levels that counts as
