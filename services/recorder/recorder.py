@@ -195,6 +195,9 @@ class WriterThread:
                     chunk_started = None
             except (RecordingError, OSError) as err:
                 self._fail(err)
+            except Exception as err:  # a bug: stop the recording loudly, never hang put()
+                log.exception("recorder writer thread failed")
+                self._fail(err)
 
     def stop(self, final_metadata: dict[str, dict[str, str]]) -> None:
         """Write what is queued, the final metadata, summary and index; close the file.
