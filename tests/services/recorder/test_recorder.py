@@ -68,7 +68,8 @@ def test_signal_finishes_the_file_with_gaps_in_metadata(procs, session_to, tmp_p
     wait_for(lambda: _received(session, WRENCH) == 57 and _received(session, FRAME) == 12,
              15, "the recorder to take every message")
     stats = _stats(session)
-    assert stats["seq_gaps"] == {WRENCH: 3, FRAME: 0}
+    assert stats["seq_gaps"][WRENCH] == 3 and stats["seq_gaps"][FRAME] == 0
+    assert stats["seq_gaps_total"] == 3
     proc.popen.send_signal(signum)
     assert proc.wait(15) == 0, proc.output()
 
