@@ -292,3 +292,20 @@ def test_template_errors() -> None:
     binary = Template.from_frames([render_contact(radius_px=40.0)], method="binary")
     with pytest.raises(ValueError):
         binary.eccentricity(analyze_contact(render_contact(radius_px=40.0)))
+
+
+def test_contact_larger_than_its_coarse_location_is_redone_on_the_whole_image(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    img = render_contact(radius_px=40.0, offset_px=(5.0, 3.0), dot_px=DOT, noise_sigma=2.0, rng=8)
+    expected = analyze_contact(img)
+    real_resize = cv2.resize
+
+    def half_seen(src: np.ndarray, *args: object, **kwargs: object) -> np.ndarray:
+        # The coarse pass sees only the left half of the contact.
+        small = real_resize(src, *args, **kwargs)  # type: ignore[call-overload]
+        small[:, 80:] = 20
+        return small
+
+    monkeypatch.setattr(cv2, "resize", half_seen)
+    assert analyze_contact(img) == expected
