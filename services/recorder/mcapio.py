@@ -28,7 +28,7 @@ import os
 import struct
 import types
 import typing
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import IO, Any, NamedTuple
 
@@ -442,18 +442,28 @@ def _stream_records(path: str | os.PathLike[str], validate_crcs: bool) -> Iterat
 def iter_messages(
     path: str | os.PathLike[str],
     *,
-    keys: str | KeyFilter | None = None,
+    keys: str | Sequence[str] | KeyFilter | None = None,
     validate_crcs: bool = True,
 ) -> Iterator[RecordedMessage]:
     """The messages of a recording in log-time order, optionally only some keys.
 
-    ``keys`` is a zenoh key expression or a predicate on full keys. A finished
+    ``keys`` is a zenoh key expression, a list of them (a key matching any is
+    kept), or a predicate on full keys. A finished
     file is read through its index; a file cut short (killed writer) is read
     sequentially up to its last complete chunk, in file order (the recorder
     writes in log-time order). Raises RecordingError for a file that is not
     MCAP or fails a CRC check.
     """
-    wanted = keys if callable(keys) else key_filter(keys)
+    if callable(keys):
+        wanted = keys
+    elif isinstance(keys, str) or keys is None:
+        wanted = key_filter(keys)
+    else:
+        filters = [key_filter(expr) for expr in keys]
+
+        def wanted(key: str) -> bool:
+            return any(f(key) for f in filters)
+
     try:
         if is_complete(path):
             with open(path, "rb") as f:

@@ -92,6 +92,8 @@ def test_key_filter_is_a_zenoh_expression(tmp_path):
     keys = {msg.key for msg in mcapio.iter_messages(path, keys="slipgrip/*/force/**")}
     assert keys == {WRENCH_KEY}
     assert list(mcapio.iter_messages(path, keys="slipgrip/rig1/**")) == []
+    both = {msg.key for msg in mcapio.iter_messages(path, keys=[FRAME_KEY, "slipgrip/*/force/*"])}
+    assert both == {FRAME_KEY, WRENCH_KEY}
 
 
 def test_unknown_key_gets_no_schema(tmp_path):
