@@ -10,7 +10,8 @@
    the recorded ones.
 
 The publisher of (1) is this file run as a script: ``python bench/test_recorder.py
-publish PORT SECONDS``.
+publish PORT SECONDS [block|drop]`` (``SLIPGRIP_BENCH_CONGESTION=drop`` to try
+zenoh's default congestion control, which the runtime's publishers use).
 """
 
 from __future__ import annotations
@@ -69,8 +70,11 @@ def _machine_busy_s() -> tuple[float, float]:
     return (total - idle) / tick, total / tick
 
 
-def publish_load(port: int, seconds: float) -> dict[str, int]:
-    """Publish the load to tcp/127.0.0.1:port; returns the count per key."""
+def publish_load(port: int, seconds: float, congestion: str = "block") -> dict[str, int]:
+    """Publish the load to tcp/127.0.0.1:port; returns the count per key.
+
+    ``congestion`` "block" (no message lost at the publisher) or "drop" (zenoh's
+    default, what the runtime's publishers use)."""
     import numpy as np
     import zenoh
 
@@ -87,7 +91,9 @@ def publish_load(port: int, seconds: float) -> dict[str, int]:
     with zenoh.open(_conf(connect=port)) as session:
         pubs = {
             key: session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK,
+                key,
+                congestion_control=(zenoh.CongestionControl.BLOCK if congestion == "block"
+                                    else zenoh.CongestionControl.DROP),
                 encoding=zenoh.Encoding("application/msgpack"),
             )
             for key in RATES_HZ
@@ -141,6 +147,7 @@ def test_recorder_load(tmp_path):
     from services.recorder import mcapio
 
     seconds = float(os.environ.get("SLIPGRIP_BENCH_S", "60"))
+    congestion = os.environ.get("SLIPGRIP_BENCH_CONGESTION", "block")
     port = _free_port()
     path = tmp_path / "load.mcap"
     rec_log = open(tmp_path / "recorder.log", "wb")  # noqa: SIM115
@@ -152,7 +159,7 @@ def test_recorder_load(tmp_path):
     publisher = None
     try:
         publisher = subprocess.Popen(
-            [sys.executable, str(Path(__file__)), "publish", str(port), str(seconds)],
+            [sys.executable, str(Path(__file__)), "publish", str(port), str(seconds), congestion],
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )
         # CPU accounting starts once the publisher is matched (its first message)
@@ -181,7 +188,8 @@ def test_recorder_load(tmp_path):
     wall = t1 - t0
     cores = os.cpu_count() or 1
     print()
-    print(f"recorder load, {seconds:.0f} s published; measured over {wall:.1f} s")
+    print(f"recorder load, {seconds:.0f} s published (congestion control {congestion}); "
+          f"measured over {wall:.1f} s")
     for key in RATES_HZ:
         print(f"  {key}: published {counts[key]}, in file {check.message_counts.get(key, 0)}, "
               f"seq gaps {meta.get('gaps/' + key)}")
@@ -307,9 +315,9 @@ def test_replay_timing(tmp_path):
 
 
 if __name__ == "__main__":
-    if len(sys.argv) == 4 and sys.argv[1] == "publish":
-        result = publish_load(int(sys.argv[2]), float(sys.argv[3]))
+    if len(sys.argv) in (4, 5) and sys.argv[1] == "publish":
+        result = publish_load(int(sys.argv[2]), float(sys.argv[3]), *sys.argv[4:5])
         print(json.dumps(result))
         sys.exit(0)
-    print("usage: python bench/test_recorder.py publish PORT SECONDS", file=sys.stderr)
+    print("usage: python bench/test_recorder.py publish PORT SECONDS [block|drop]", file=sys.stderr)
     sys.exit(2)
