@@ -86,7 +86,9 @@ def _metadata(scn: Scenario, mode: str) -> dict[str, dict[str, str]]:
     }
 
 
-def run_lockstep(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tuple[int, float]:
+def run_lockstep(
+    scn: Scenario, out_mcap: Path, *, progress: bool = True, with_controller: bool = True
+) -> tuple[int, float]:
     """Run ``scn`` on the in-process runtime; returns (scenario start ns, wall seconds)."""
     wall0 = time.monotonic()
     bus = InProcessBus(start_ns=LOCKSTEP_EPOCH_NS)
@@ -108,7 +110,8 @@ def run_lockstep(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
         bus.add(CameraService(SimCameraConfig(fps=cam.fps, pixels_per_m=cam.pixels_per_m,
                                               noise_std=cam.noise_std, blur_px=cam.blur_px, seed=scn.seed)))
         bus.add(EstimatorService(EstimatorSettings(rig=scn.estimator_rig)))
-        bus.add(ControllerService(scn.controller))
+        if with_controller:
+            bus.add(ControllerService(scn.controller))
         start_ns = bus.now_ns
         bar = Progress(f"[{scn.name} lockstep]", scn.duration_s, progress)
         step_s = 0.5
