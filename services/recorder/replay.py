@@ -23,6 +23,7 @@ import queue
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, TextIO
@@ -42,6 +43,7 @@ SERVICE = "replay"
 # unless asked to (--allow-commands).
 COMMAND_SUFFIXES = ("/motor/current_cmd",)
 LINGER_S = 0.3  # after the last message, before the session closes
+PREFETCH_BYTES = 64 * 1024 * 1024  # payload bytes the reader may hold ahead
 _END = object()
 
 
@@ -135,6 +137,45 @@ class ReplayProgress:
     error: str | None = None
 
 
+class _Prefetch:
+    """FIFO between the reader and the publisher, bounded in items and in bytes."""
+
+    def __init__(self, max_items: int, max_bytes: int) -> None:
+        self._items: deque[tuple[Any, int]] = deque()
+        self._bytes = 0
+        self._max_items = max_items
+        self._max_bytes = max_bytes
+        self._cond = threading.Condition()
+
+    def full(self) -> bool:
+        with self._cond:
+            return len(self._items) >= self._max_items or self._bytes >= self._max_bytes
+
+    def put(self, item: Any, size: int, stop: threading.Event) -> bool:
+        """Wait for room, then append; False if ``stop`` was set first."""
+        with self._cond:
+            while self._items and (
+                len(self._items) >= self._max_items or self._bytes + size > self._max_bytes
+            ):
+                if stop.is_set():
+                    return False
+                self._cond.wait(0.1)
+            self._items.append((item, size))
+            self._bytes += size
+            self._cond.notify_all()
+            return True
+
+    def get(self, timeout_s: float) -> Any:
+        """The next item; raises queue.Empty after ``timeout_s``."""
+        with self._cond:
+            if not self._items and not self._cond.wait_for(lambda: bool(self._items), timeout_s):
+                raise queue.Empty
+            item, size = self._items.popleft()
+            self._bytes -= size
+            self._cond.notify_all()
+            return item
+
+
 class Replayer:
     """Publishes a recording through ``publish(full_key, payload)`` on its own thread.
 
@@ -174,27 +215,21 @@ class Replayer:
         self._thread.join(timeout_s)
         return not self._thread.is_alive()
 
-    def _reader(self, out: queue.Queue[Any]) -> None:
+    def _reader(self, out: _Prefetch) -> None:
         """Fill ``out`` with (due_ns, message), then _END (or the error text)."""
         try:
             for item in schedule(self.settings):
-                while not self._stop.is_set():
-                    try:
-                        out.put(item, timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
-                if self._stop.is_set():
+                if not out.put(item, len(item[1].payload), self._stop):
                     return
         except RecordingError as err:
-            out.put(("error", str(err)))
+            out.put(("error", str(err)), 0, self._stop)
             return
-        out.put(_END)
+        out.put(_END, 0, self._stop)
 
     def _one_pass(self) -> bool:
         """Publish the recording once; False when stopped or failed."""
-        # bounded by count: about prefetch_s of a 2.2 kHz recording
-        ahead: queue.Queue[Any] = queue.Queue(maxsize=max(64, int(self.settings.prefetch_s * 2500)))
+        # about prefetch_s of a 2.2 kHz recording, and never more than PREFETCH_BYTES
+        ahead = _Prefetch(max(64, int(self.settings.prefetch_s * 2500)), PREFETCH_BYTES)
         reader = threading.Thread(target=self._reader, args=(ahead,), name="replay-reader",
                                   daemon=True)
         reader.start()
@@ -210,7 +245,7 @@ class Replayer:
         last_progress = 0.0
         while not self._stop.is_set():
             try:
-                item = ahead.get(timeout=0.2)
+                item = ahead.get(0.2)
             except queue.Empty:
                 continue
             if item is _END:

@@ -151,3 +151,22 @@ def test_remap_replaces_whole_chunks_only():
         parse_remap("no-equals-sign")
     with pytest.raises(ValueError):
         parse_remap("slipgrip/*=x")
+
+
+def test_prefetch_is_bounded_in_bytes():
+    from services.recorder.replay import _Prefetch
+
+    stop = threading.Event()
+    ahead = _Prefetch(max_items=100, max_bytes=1000)
+    assert ahead.put("a", 600, stop) and not ahead.full()
+    done: list[bool] = []
+    putter = threading.Thread(target=lambda: done.append(ahead.put("b", 600, stop)))
+    putter.start()
+    putter.join(0.3)
+    assert putter.is_alive()  # 1200 bytes would not fit: it waits
+    assert ahead.get(1.0) == "a"
+    putter.join(5)
+    assert done == [True] and ahead.get(1.0) == "b"
+    stop.set()
+    assert ahead.put("c", 10_000, stop)  # an empty buffer takes any item
+    assert ahead.put("d", 1, stop) is False  # full, and stopped: gives up
