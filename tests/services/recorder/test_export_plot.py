@@ -123,3 +123,15 @@ def test_export_writes_nan_as_null_and_the_schema_allows_it(tmp_path):
         summary = make_reader(f, validate_crcs=True).get_summary()
     schema = json.loads(next(iter(summary.schemas.values())).data)
     assert schema["properties"]["phi"]["type"] == ["number", "null"]
+
+
+def test_the_slipgrip_dispatcher_reaches_plot_and_export(recording, tmp_path, capsys):
+    from services import cli
+
+    assert cli.main(["plot", str(recording), "-o", str(tmp_path / "f.png")]) == 0
+    assert cli.main(["export", "--foxglove", str(recording), str(tmp_path / "f.mcap")]) == 0
+    assert "wrote 200 messages" in capsys.readouterr().out
+    for name in ("record", "replay", "view"):
+        with pytest.raises(SystemExit) as exit_info:
+            cli.main([name, "--help"])
+        assert exit_info.value.code == 0
