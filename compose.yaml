@@ -1,2 +1,183 @@
-name: slipgrip
-services: {}
+# slipgrip: one service per process, on the host network (every endpoint is on
+# 127.0.0.1). Profiles: `sim` (the simulated rig, hosting the simulated force
+# board and motor drive on two loopback CAN buses) and `real` (camera on
+# /dev/video0, force sensor and drive on SocketCAN can0). The router and the
+# estimator, controller and recorder run in both.
+#
+#   docker-compose --profile sim up          # or, without Docker:
+#   slipgrip up --profile sim                # the same services as local processes
+#
+# `slipgrip up` reads this file: it replaces `python -m MODULE` by the running
+# interpreter, starts the router and the CAN buses on free loopback ports (and
+# puts their addresses in the commands in place of the ones below), gives every
+# service its own --rig and --connect, and starts a service once what it
+# depends_on is up. The labels tell it what a service is:
+#   slipgrip.role: router | can-bus | service (declares slipgrip/<rig>/alive/<name>)
+#   slipgrip.name: the service name of its liveliness token (and of `slipgrip up NAME`)
+#   slipgrip.can-channel: the python-can channel a can-bus serves
+# It understands the subset of YAML used here: mappings, lists, quoted and plain
+# scalars, folded (>-) commands and ${VAR:-default}. Keep to that subset.
+version: "3.9"
+
+services:
+  router:
+    image: slipgrip:dev
+    build: .
+    network_mode: host
+    command: python -m common.transport --listen tcp/127.0.0.1:7447
+    labels:
+      slipgrip.role: router
+
+  can-force:
+    image: slipgrip:dev
+    build: .
+    network_mode: host
+    profiles: [sim]
+    command: python -m can_remote -i virtual -c 0 -H 127.0.0.1 -p 54701
+    labels:
+      slipgrip.role: can-bus
+      slipgrip.can-channel: ws://127.0.0.1:54701/
+
+  can-motor:
+    image: slipgrip:dev
+    build: .
+    network_mode: host
+    profiles: [sim]
+    command: python -m can_remote -i virtual -c 0 -H 127.0.0.1 -p 54702
+    labels:
+      slipgrip.role: can-bus
+      slipgrip.can-channel: ws://127.0.0.1:54702/
+
+  sim:
+    image: slipgrip:dev
+    build: .
+    network_mode: host
+    profiles: [sim]
+    command: >-
+      python -m services.sim --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
+      --scenario ${SLIPGRIP_SCENARIO:-demo} --devices can
+      --force-can-interface remote --force-can-channel ws://127.0.0.1:54701/
+      --motor-can-interface remote --motor-can-channel ws://127.0.0.1:54702/
+    labels:
+      slipgrip.role: service
+      slipgrip.name: sim
+    depends_on: [router, can-force, can-motor]
+
+  camera-sim:
+    image: slipgrip:dev
+    build: .
+    network_mode: host
+    profiles: [sim]
+    command: >-
+      python -m services.camera --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
+      --source sim
+    labels:
+      slipgrip.role: service
+      slipgrip.name: camera
+    depends_on: [router, sim]
+
+  camera-real:
+    image: slipgrip:dev
+    build: .
+    network_mode: host
+    profiles: [real]
+    command: >-
+      python -m services.camera --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
+      --source opencv --device ${SLIPGRIP_CAMERA:-0}
+    devices:
+      - /dev/video0:/dev/video0
+    labels:
+      slipgrip.role: service
+      slipgrip.name: camera
+    depends_on: [router]
+
+  force-sim:
+    image: slipgrip:dev
+    build: .
+    network_mode: host
+    profiles: [sim]
+    restart: on-failure
+    command: >-
+      python -m services.force --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
+      --can-interface remote --can-channel ws://127.0.0.1:54701/
+    labels:
+      slipgrip.role: service
+      slipgrip.name: force
+    depends_on: [router, can-force, sim]
+
+  force-real:
+    image: slipgrip:dev
+    build: .
+    network_mode: host
+    profiles: [real]
+    restart: on-failure
+    command: >-
+      python -m services.force --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
+      --can-interface socketcan --can-channel can0
+    labels:
+      slipgrip.role: service
+      slipgrip.name: force
+    depends_on: [router]
+
+  motor-sim:
+    image: slipgrip:dev
+    build: .
+    network_mode: host
+    profiles: [sim]
+    restart: on-failure
+    command: >-
+      python -m services.motor --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
+      --can-interface remote --can-channel ws://127.0.0.1:54702/
+    labels:
+      slipgrip.role: service
+      slipgrip.name: motor
+    depends_on: [router, can-motor, sim]
+
+  motor-real:
+    image: slipgrip:dev
+    build: .
+    network_mode: host
+    profiles: [real]
+    restart: on-failure
+    command: >-
+      python -m services.motor --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
+      --can-interface socketcan --can-channel can0
+    labels:
+      slipgrip.role: service
+      slipgrip.name: motor
+    depends_on: [router]
+
+  estimator:
+    image: slipgrip:dev
+    build: .
+    network_mode: host
+    command: python -m services.estimator --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
+    labels:
+      slipgrip.role: service
+      slipgrip.name: estimator
+    depends_on: [router]
+
+  controller:
+    image: slipgrip:dev
+    build: .
+    network_mode: host
+    command: python -m services.controller --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
+    labels:
+      slipgrip.role: service
+      slipgrip.name: controller
+    depends_on: [router]
+
+  recorder:
+    image: slipgrip:dev
+    build: .
+    network_mode: host
+    working_dir: /data
+    volumes:
+      - ./recordings:/data
+    command: >-
+      python -m services.recorder --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
+      -o ${SLIPGRIP_RECORDING:-slipgrip.mcap}
+    labels:
+      slipgrip.role: service
+      slipgrip.name: recorder
+    depends_on: [router]

@@ -21,6 +21,7 @@ until SIGINT/SIGTERM.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import ctypes
 import logging
@@ -33,10 +34,10 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from types import TracebackType
+from types import FrameType, TracebackType
 
 import zenoh
 
@@ -128,6 +129,7 @@ class ProcessGroup:
         self._alive: set[str] = set()
         self._alive_lock = threading.Lock()
         self._liveliness_sub: object | None = None
+        self._announced: set[str] = set()
         self._closed = False
 
     # -- context manager
@@ -143,10 +145,10 @@ class ProcessGroup:
     ) -> None:
         self.close()
 
-    def close(self) -> dict[str, int | None]:
-        """``stop_all()``, then remove the temporary log directory (if the group made
-        it). Idempotent; returns the exit codes of ``stop_all``."""
-        codes = self.stop_all()
+    def close(self, timeout_s: float = 5.0) -> dict[str, int | None]:
+        """``stop_all(timeout_s)``, then remove the temporary log directory (if the group
+        made it). Idempotent; returns the exit codes of ``stop_all``."""
+        codes = self.stop_all(timeout_s)
         if self._own_log_dir and not self._closed:
             shutil.rmtree(self.log_dir, ignore_errors=True)
         self._closed = True
@@ -278,7 +280,17 @@ class ProcessGroup:
         ``server.args`` are the flags a CAN program takes to join it. Raises
         DeviceError if it does not start."""
         self._check_new(name)
-        server = LoopbackCanServer().start()
+        # LoopbackCanServer's process shares our process group: a Ctrl-C at the
+        # terminal would kill the bus before the services on it are stopped. A child
+        # inherits an ignored SIGINT, so ignore it while the server is spawned (it is
+        # stopped with SIGTERM). A SIGTERM sent to the whole group still reaches it.
+        in_main_thread = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main_thread else None
+        try:
+            server = LoopbackCanServer().start()
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
         self._entries.append(_Entry(name, can=server))
         log.info("loopback CAN bus %s on %s", name, server.channel)
         return server
@@ -321,9 +333,25 @@ class ProcessGroup:
         with self._alive_lock:
             return set(self._alive)
 
-    def wait_alive(self, names: Iterable[str], timeout_s: float = 20.0) -> None:
+    def exited(self) -> dict[str, int]:
+        """``{name: exit code}`` of the processes that have exited (by themselves or
+        stopped), in start order."""
+        return {
+            e.name: code
+            for e in self._entries
+            if e.proc is not None and (code := e.proc.poll()) is not None
+        }
+
+    def wait_alive(
+        self,
+        names: Iterable[str],
+        timeout_s: float = 20.0,
+        *,
+        on_alive: Callable[[str], None] | None = None,
+    ) -> None:
         """Wait until every service in ``names`` has declared its liveliness token
-        ``slipgrip/<rig>/alive/<name>``.
+        ``slipgrip/<rig>/alive/<name>``; ``on_alive(name)`` is called (on this thread)
+        once for each as it is first seen by a call of this group.
 
         Raises ServiceStartError at once when one of this group's processes has
         exited (naming it, its exit code and its log tail; a process whose name is
@@ -332,7 +360,13 @@ class ProcessGroup:
         wanted = list(dict.fromkeys(names))
         deadline = time.monotonic() + timeout_s
         while True:
-            missing = [n for n in wanted if n not in self.alive()]
+            alive = self.alive()
+            for n in wanted:
+                if n in alive and n not in self._announced:
+                    self._announced.add(n)
+                    if on_alive is not None:
+                        on_alive(n)
+            missing = [n for n in wanted if n not in alive]
             exited = [e for e in self._entries if e.proc is not None and e.proc.poll() is not None]
             if exited:
                 text = "\n".join(self._describe(e) for e in exited)
@@ -434,7 +468,511 @@ class ProcessGroup:
         return None
 
 
+# ---------------------------------------------------------------------------- compose.yaml
+
+DEFAULT_COMPOSE = REPO / "compose.yaml"
+PROFILES = ("sim", "real")
+ROLES = ("router", "can-bus", "service")
+
+
+class ComposeError(SlipgripError, ValueError):
+    """compose.yaml cannot be read or uses what ``slipgrip up`` does not understand;
+    the message names the file, the line or service, and what was expected."""
+
+
+def _strip_comment(line: str) -> str:
+    quote = ""
+    for i, ch in enumerate(line):
+        if quote:
+            if ch == quote:
+                quote = ""
+        elif ch in "'\"" and (i == 0 or line[i - 1] in " \t[,:{"):
+            quote = ch
+        elif ch == "#" and (i == 0 or line[i - 1] in " \t"):
+            return line[:i].rstrip()
+    return line.rstrip()
+
+
+def _scalar(text: str, where: str) -> object:
+    text = text.strip()
+    if not text:
+        return None
+    if text[0] in "'\"":
+        if len(text) < 2 or text[-1] != text[0]:
+            raise ComposeError(f"{where}: unterminated quoted string {text!r}")
+        body = text[1:-1]
+        return body.replace("''", "'") if text[0] == "'" else body.replace('\\"', '"')
+    if text[0] == "[":
+        if text[-1] != "]":
+            raise ComposeError(f"{where}: a flow list must end on its line: {text!r}")
+        inner = text[1:-1].strip()
+        return [_scalar(part, where) for part in inner.split(",")] if inner else []
+    if text[0] in "{&*!|>":
+        raise ComposeError(f"{where}: {text[0]!r} is outside the YAML subset slipgrip up reads")
+    if text in ("null", "~", "Null", "NULL"):
+        return None
+    if text in ("true", "True", "TRUE"):
+        return True
+    if text in ("false", "False", "FALSE"):
+        return False
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def _split_key(content: str, where: str) -> tuple[str, str] | None:
+    """``key: rest`` -> (key, rest); None if the line is not a mapping entry."""
+    if content[0] in "'\"":
+        end = content.find(content[0], 1)
+        if end < 0 or not content[end + 1 :].startswith(":"):
+            return None
+        key, rest = content[1:end], content[end + 2 :]
+    else:
+        colon = content.find(": ")
+        if colon < 0 and content.endswith(":"):
+            colon = len(content) - 1
+        if colon <= 0:
+            return None
+        key, rest = content[:colon], content[colon + 1 :]
+    return key.strip(), rest.strip()
+
+
+def parse_yaml_subset(text: str, source: str = "compose.yaml") -> object:
+    """Parse the subset of YAML that compose.yaml keeps to: block mappings and lists,
+    flow lists of scalars on one line (``[a, b]``), quoted and plain scalars, folded
+    and literal block scalars (``>``, ``>-``, ``|``, ``|-``) and comments. Raises
+    ComposeError (naming ``source`` and the line) on anything else (anchors, flow
+    mappings, tabs)."""
+    lines: list[tuple[int, int, str]] = []  # (line number, indent, content)
+    raw = text.splitlines()
+    for number, line in enumerate(raw, 1):
+        if "\t" in line[: len(line) - len(line.lstrip())]:
+            raise ComposeError(f"{source}:{number}: tab in indentation")
+        content = _strip_comment(line)
+        if content.strip() and content.strip() not in ("---",):
+            lines.append((number, len(content) - len(content.lstrip()), content.strip()))
+    pos = 0
+
+    def block_scalar(style: str, number: int, parent_indent: int) -> str:
+        nonlocal pos
+        body: list[str] = []
+        # The raw lines after the header, while indented deeper (or blank).
+        i = number  # raw index of the next line (number is 1-based)
+        indent: int | None = None
+        while i < len(raw):
+            line = raw[i]
+            if line.strip():
+                this = len(line) - len(line.lstrip())
+                if this <= parent_indent:
+                    break
+                indent = this if indent is None else indent
+                body.append(line[indent:])
+            else:
+                body.append("")
+            i += 1
+        while pos < len(lines) and lines[pos][0] <= i:
+            pos += 1
+        while body and not body[-1]:
+            body.pop()
+        if style[0] == "|":
+            out = "\n".join(body)
+        else:
+            out = ""
+            for line in body:
+                out += ("\n" if not line else (" " if out and not out.endswith("\n") else "")) + line
+        return out if style.endswith("-") else out + "\n"
+
+    def value_after(rest: str, number: int, indent: int, where: str) -> object:
+        nonlocal pos
+        if rest in (">", ">-", "|", "|-"):
+            return block_scalar(rest, number, indent)
+        if rest:
+            return _scalar(rest, where)
+        if pos < len(lines) and (
+            lines[pos][1] > indent or (lines[pos][1] == indent and lines[pos][2].startswith("- "))
+        ):
+            return block(lines[pos][1])
+        return None
+
+    def block(indent: int) -> object:
+        nonlocal pos
+        number, _, content = lines[pos]
+        if content == "-" or content.startswith("- "):
+            items: list[object] = []
+            while pos < len(lines) and lines[pos][1] == indent and (
+                lines[pos][2] == "-" or lines[pos][2].startswith("- ")
+            ):
+                number, _, content = lines[pos]
+                pos += 1
+                rest = content[1:].strip()
+                where = f"{source}:{number}"
+                if rest and _split_key(rest, where) is not None:
+                    raise ComposeError(f"{where}: a mapping inside a list is outside the subset")
+                items.append(value_after(rest, number, indent, where))
+            return items
+        mapping: dict[str, object] = {}
+        while pos < len(lines) and lines[pos][1] == indent:
+            number, _, content = lines[pos]
+            where = f"{source}:{number}"
+            entry = _split_key(content, where)
+            if entry is None:
+                raise ComposeError(f"{where}: expected 'key: value', got {content!r}")
+            key, rest = entry
+            if key in mapping:
+                raise ComposeError(f"{where}: duplicate key {key!r}")
+            pos += 1
+            mapping[key] = value_after(rest, number, indent, where)
+        if pos < len(lines) and lines[pos][1] > indent:
+            number, _, content = lines[pos]
+            raise ComposeError(f"{source}:{number}: unexpected indentation of {content!r}")
+        return mapping
+
+    if not lines:
+        return None
+    result = block(lines[0][1])
+    if pos < len(lines):
+        number, _, content = lines[pos]
+        raise ComposeError(f"{source}:{number}: unexpected {content!r}")
+    return result
+
+
+def _interpolate(value: object, env: dict[str, str], where: str) -> object:
+    """Compose's variable substitution: ``$$``, ``$VAR``, ``${VAR}``, ``${VAR:-default}``,
+    ``${VAR-default}``, in every string value (not in keys)."""
+    if isinstance(value, dict):
+        return {k: _interpolate(v, env, f"{where}.{k}") for k, v in value.items()}
+    if isinstance(value, list):
+        return [_interpolate(v, env, where) for v in value]
+    if not isinstance(value, str) or "$" not in value:
+        return value
+    out, i = [], 0
+    while i < len(value):
+        ch = value[i]
+        if ch != "$":
+            out.append(ch)
+            i += 1
+            continue
+        nxt = value[i + 1 : i + 2]
+        if nxt == "$":
+            out.append("$")
+            i += 2
+        elif nxt == "{":
+            end = value.find("}", i)
+            if end < 0:
+                raise ComposeError(f"{where}: unterminated ${{...}} in {value!r}")
+            expr = value[i + 2 : end]
+            for sep in (":-", "-"):
+                name, found, default = expr.partition(sep)
+                if found:
+                    got = env.get(name)
+                    use_default = got is None or (sep == ":-" and got == "")
+                    out.append(default if use_default else str(got))
+                    break
+            else:
+                out.append(env.get(expr, ""))
+            i = end + 1
+        else:
+            j = i + 1
+            while j < len(value) and (value[j].isalnum() or value[j] == "_"):
+                j += 1
+            out.append(env.get(value[i + 1 : j], "") if j > i + 1 else "$")
+            i = max(j, i + 1)
+    return "".join(out)
+
+
+def load_compose(path: Path = DEFAULT_COMPOSE, env: dict[str, str] | None = None) -> dict[str, object]:
+    """compose.yaml as a dict, with ``${VAR:-default}`` substituted from ``env``
+    (default os.environ). PyYAML's safe_load is used when it is installed, the
+    subset parser otherwise. Raises ComposeError."""
+    try:
+        text = Path(path).read_text()
+    except OSError as err:
+        raise ComposeError(f"cannot read {path}: {err}") from err
+    try:
+        import yaml
+    except ImportError:
+        data = parse_yaml_subset(text, str(path))
+    else:
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as err:
+            raise ComposeError(f"{path}: {err}") from err
+    if not isinstance(data, dict) or not isinstance(data.get("services"), dict):
+        raise ComposeError(f"{path}: expected a top-level 'services:' mapping")
+    out = _interpolate(data, dict(os.environ) if env is None else env, str(path))
+    assert isinstance(out, dict)
+    return out
+
+
+@dataclass(frozen=True)
+class ComposeService:
+    """One service of compose.yaml as ``slipgrip up`` runs it.
+
+    ``key``: its compose name (``force-sim``); ``name``: the process and liveliness
+    name (label ``slipgrip.name``, else ``key``); ``module`` and ``args``: the
+    command after ``python -m`` (``--rig``/``--connect`` removed: the group gives its
+    own); ``can_channel``: the channel a ``can-bus`` serves in compose."""
+
+    key: str
+    name: str
+    role: str
+    module: str
+    args: tuple[str, ...]
+    profiles: tuple[str, ...]
+    depends_on: tuple[str, ...]
+    can_channel: str | None = None
+
+    def enabled(self, profile: str) -> bool:
+        """Whether ``docker-compose --profile PROFILE up`` would start it."""
+        return not self.profiles or profile in self.profiles
+
+
+def _str_list(value: object, where: str) -> tuple[str, ...]:
+    if value is None:
+        return ()
+    if isinstance(value, str):
+        return (value,)
+    if isinstance(value, list) and all(isinstance(v, str) for v in value):
+        return tuple(value)
+    if isinstance(value, dict):  # depends_on in its long form
+        return tuple(str(k) for k in value)
+    raise ComposeError(f"{where}: expected a list of names, got {value!r}")
+
+
+def _strip_flags(argv: list[str], flags: tuple[str, ...]) -> list[str]:
+    out: list[str] = []
+    skip = False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg in flags:
+            skip = True
+        elif not any(arg.startswith(f + "=") for f in flags):
+            out.append(arg)
+    return out
+
+
+def compose_services(compose: dict[str, object], source: str = "compose.yaml") -> list[ComposeService]:
+    """The services of a loaded compose.yaml in file order. Raises ComposeError on a
+    service ``slipgrip up`` cannot run (no ``python -m`` command, unknown role or
+    profile, a depends_on naming no service)."""
+    import shlex
+
+    raw = compose["services"]
+    assert isinstance(raw, dict)
+    services = []
+    for key, spec in raw.items():
+        where = f"{source}: service {key}"
+        if not isinstance(spec, dict):
+            raise ComposeError(f"{where}: expected a mapping")
+        labels = spec.get("labels") or {}
+        if isinstance(labels, list):
+            labels = dict(str(item).partition("=")[::2] for item in labels)
+        if not isinstance(labels, dict):
+            raise ComposeError(f"{where}: labels must be a mapping")
+        role = str(labels.get("slipgrip.role", "service"))
+        if role not in ROLES:
+            raise ComposeError(f"{where}: slipgrip.role {role!r}: one of {', '.join(ROLES)}")
+        command = spec.get("command")
+        argv = shlex.split(command) if isinstance(command, str) else list(_str_list(command, where))
+        if len(argv) < 3 or argv[0] not in ("python", "python3") or argv[1] != "-m":
+            raise ComposeError(f"{where}: command must be 'python -m MODULE ...', got {command!r}")
+        profiles = _str_list(spec.get("profiles"), where)
+        for profile in profiles:
+            if profile not in PROFILES:
+                raise ComposeError(f"{where}: profile {profile!r}: one of {', '.join(PROFILES)}")
+        channel = labels.get("slipgrip.can-channel")
+        if role == "can-bus" and not channel:
+            raise ComposeError(f"{where}: a can-bus needs the label slipgrip.can-channel")
+        services.append(
+            ComposeService(
+                key=str(key),
+                name=str(labels.get("slipgrip.name", key)),
+                role=role,
+                module=argv[2],
+                args=tuple(_strip_flags(argv[3:], ("--rig", "--connect"))),
+                profiles=profiles,
+                depends_on=_str_list(spec.get("depends_on"), where),
+                can_channel=str(channel) if channel else None,
+            )
+        )
+    keys_ = {s.key for s in services}
+    for service in services:
+        for dep in service.depends_on:
+            if dep not in keys_:
+                raise ComposeError(f"{source}: service {service.key} depends on {dep!r}, which is not a service")
+    return services
+
+
+def select_services(
+    services: list[ComposeService], profile: str, wanted: Iterable[str] = ()
+) -> list[ComposeService]:
+    """The services ``slipgrip up --profile PROFILE [WANTED ...]`` starts, in start
+    order: the enabled ones (no profile, or PROFILE among theirs), or only WANTED
+    (compose key or slipgrip name) and what they depend on; dependencies first, file
+    order otherwise. Raises ComposeError on an unknown name, a dependency outside
+    the profile, or a cycle."""
+    enabled = {s.key: s for s in services if s.enabled(profile)}
+    by_name: dict[str, list[str]] = {}
+    for s in enabled.values():
+        by_name.setdefault(s.key, []).append(s.key)
+        if s.name != s.key:
+            by_name.setdefault(s.name, []).append(s.key)
+    wanted = list(wanted)
+    roots: list[str] = []
+    for name in wanted:
+        if name not in by_name:
+            raise ComposeError(
+                f"no service {name!r} in profile {profile}; there are: {', '.join(sorted(by_name))}"
+            )
+        roots += by_name[name]
+    if not wanted:
+        roots = list(enabled)
+    order: list[ComposeService] = []
+    state: dict[str, str] = {}
+
+    def visit(key: str, chain: tuple[str, ...]) -> None:
+        if state.get(key) == "done":
+            return
+        if state.get(key) == "visiting":
+            raise ComposeError(f"depends_on cycle: {' -> '.join((*chain, key))}")
+        if key not in enabled:
+            raise ComposeError(f"{chain[-1]} depends on {key}, which is not in profile {profile}")
+        state[key] = "visiting"
+        for dep in enabled[key].depends_on:
+            visit(dep, (*chain, key))
+        state[key] = "done"
+        order.append(enabled[key])
+
+    file_order = [s.key for s in services]
+    for key in sorted(set(roots), key=file_order.index):
+        visit(key, ())
+    names = [s.name for s in order]
+    doubles = sorted({n for n in names if names.count(n) > 1})
+    if doubles:
+        raise ComposeError(f"profile {profile} runs two services named {', '.join(doubles)}")
+    return order
+
+
+# ---------------------------------------------------------------------------- slipgrip up
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="slipgrip up",
+        description="Run the services of compose.yaml as local processes on 127.0.0.1 "
+        "until SIGINT/SIGTERM: a zenoh router on a free port, the CAN buses as loopback "
+        "servers, every service connected to the router.",
+    )
+    parser.add_argument("services", nargs="*", metavar="SERVICE",
+                        help="only these (compose name or service name) and what they depend on")
+    parser.add_argument("--profile", choices=PROFILES, default="sim", help="compose profile (default %(default)s)")
+    parser.add_argument("--rig", default=os.environ.get("SLIPGRIP_RIG", keys.DEFAULT_RIG),
+                        help="rig name (default $SLIPGRIP_RIG or %(default)s)")
+    parser.add_argument("-f", "--file", type=Path, default=None,
+                        help="compose file (default ./compose.yaml, else the repository's)")
+    parser.add_argument("--log-dir", type=Path, default=None,
+                        help="where NAME.log files go (default a new directory under /tmp, kept)")
+    parser.add_argument("--timeout-s", type=float, default=30.0,
+                        help="how long a service may take to come alive (default %(default)s s)")
+    parser.add_argument("--stop-timeout-s", type=float, default=5.0,
+                        help="grace after SIGINT, then after SIGTERM (default %(default)s s)")
+    parser.add_argument("--list", action="store_true", help="print what would run, start nothing")
+    return parser
+
+
+def _substitute(args: tuple[str, ...], channels: dict[str, str]) -> list[str]:
+    out = []
+    for arg in args:
+        for old, new in channels.items():
+            arg = arg.replace(old, new)
+        out.append(arg)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``slipgrip up``: not written yet."""
-    print("slipgrip up: not implemented yet", file=sys.stderr)
-    return 2
+    """``slipgrip up [--profile sim|real] [SERVICE ...]``; the exit code: 0 when every
+    process came up and stopped with 0, 1 if one failed, 2 on bad flags or compose."""
+    args = _build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    path = args.file or (Path("compose.yaml") if Path("compose.yaml").is_file() else DEFAULT_COMPOSE)
+    env = {**os.environ, "SLIPGRIP_RIG": args.rig}
+    try:
+        keys.prefix(args.rig)
+        plan = select_services(compose_services(load_compose(path, env), str(path)), args.profile, args.services)
+    except (ComposeError, ValueError) as err:
+        print(f"slipgrip up: {err}", file=sys.stderr)
+        return 2
+    if args.list:
+        for s in plan:
+            print(f"{s.key:<12} {s.role:<8} {s.name:<10} python -m {s.module} {' '.join(s.args)}")
+        return 0
+
+    stop = threading.Event()
+    starting = True
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+        if starting:
+            raise KeyboardInterrupt
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    log_dir = args.log_dir or Path(tempfile.mkdtemp(prefix="slipgrip-up-"))
+    failed = False
+    codes: dict[str, int | None] = {}
+    print(f"slipgrip up: profile {args.profile}, rig {args.rig}, logs in {log_dir}", flush=True)
+    group = ProcessGroup(rig=args.rig, log_dir=log_dir)
+    try:
+        channels: dict[str, str] = {}
+
+        def alive_line(name: str) -> None:
+            print(f"  {name:<12} alive (pid {group.process(name).pid})", flush=True)
+
+        for s in plan:
+            deps = [d.name for d in plan if d.key in s.depends_on and d.role == "service"]
+            if deps:
+                group.wait_alive(deps, args.timeout_s, on_alive=alive_line)
+            if s.role == "router":
+                endpoint = group.start_router()
+                print(f"  {s.key:<12} {endpoint}", flush=True)
+            elif s.role == "can-bus":
+                server = group.can_server(s.name)
+                assert s.can_channel is not None
+                channels[s.can_channel] = server.channel
+                print(f"  {s.key:<12} CAN bus {server.channel}", flush=True)
+            else:
+                group.start(s.name, s.module, _substitute(s.args, channels))
+        group.wait_alive([s.name for s in plan if s.role == "service"], args.timeout_s, on_alive=alive_line)
+        starting = False
+        print("slipgrip up: all alive; Ctrl-C (SIGINT) or SIGTERM stops them", flush=True)
+        reported: set[str] = set()
+        while not stop.wait(0.2):
+            for name, exit_code in group.exited().items():
+                if name not in reported:
+                    reported.add(name)
+                    failed = True
+                    print(f"  {name:<12} exited with code {exit_code}; see {group.log_path(name)}", flush=True)
+    except ServiceStartError as err:
+        failed = True
+        print(f"slipgrip up: {err}", file=sys.stderr, flush=True)
+    except KeyboardInterrupt:
+        failed = True  # stopped before everything was up
+        print("slipgrip up: interrupted during start-up", file=sys.stderr, flush=True)
+    except SlipgripError as err:  # a CAN bus that does not start (DeviceError)
+        failed = True
+        print(f"slipgrip up: {err}", file=sys.stderr, flush=True)
+    finally:
+        starting = False
+        print("slipgrip up: stopping", flush=True)
+        codes = group.close(args.stop_timeout_s)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    for name, code in codes.items():
+        print(f"  {name:<12} exit {code}", flush=True)
+    clean = not failed and all(code == 0 for code in codes.values())
+    return 0 if clean else 1

@@ -6,6 +6,8 @@ also a program that ignores SIGINT, for the escalation test.
 
 from __future__ import annotations
 
+import os
+import re
 import signal
 import sys
 import threading
@@ -15,7 +17,18 @@ from pathlib import Path
 import pytest
 
 from common.messages import Status, decode
-from services.launcher import ProcessGroup, ServiceStartError
+from services import launcher
+from services.launcher import (
+    ComposeError,
+    ComposeService,
+    ProcessGroup,
+    ServiceStartError,
+    compose_services,
+    load_compose,
+    parse_yaml_subset,
+    select_services,
+)
+from tests.conftest import ProcessManager
 
 SELF_MODULE = "tests.services.test_launcher"
 
@@ -119,6 +132,209 @@ def test_names_must_be_unique(tmp_path: Path, rig_name: str) -> None:
             group.can_server("bus")
         with pytest.raises(KeyError, match="started: bus"):
             group.process("nothing")
+
+
+# ---------------------------------------------------------------- the YAML subset
+
+
+def test_subset_parser_reads_mappings_lists_folded_commands_and_comments() -> None:
+    text = """
+# a comment
+version: "3.9"
+services:
+  a:
+    command: >-
+      python -m x --flag 'a b'   # not a comment inside a folded scalar? it is text
+      --other "#not-a-comment"
+    profiles: [sim, real]
+    labels:
+      slipgrip.role: service   # trailing comment
+    depends_on:
+      - b
+  b:
+    command: python -m y
+    count: 3
+    on: true
+    empty:
+"""
+    data = parse_yaml_subset(text)
+    assert data == {
+        "version": "3.9",
+        "services": {
+            "a": {
+                "command": "python -m x --flag 'a b'   # not a comment inside a folded scalar? it is text "
+                "--other \"#not-a-comment\"",
+                "profiles": ["sim", "real"],
+                "labels": {"slipgrip.role": "service"},
+                "depends_on": ["b"],
+            },
+            "b": {"command": "python -m y", "count": 3, "on": True, "empty": None},
+        },
+    }
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("a: &anchor 1\n", "outside the YAML subset"),
+        ("a: {b: 1}\n", "outside the YAML subset"),
+        ("a:\n  - b: 1\n", "mapping inside a list"),
+        ("a: 1\na: 2\n", "duplicate key"),
+        ("a: 1\n    b: 2\n", "unexpected indentation"),
+        ("a: 'open\n", "unterminated"),
+    ],
+)
+def test_subset_parser_rejects_what_it_does_not_read(text: str, message: str) -> None:
+    with pytest.raises(ComposeError, match=message):
+        parse_yaml_subset(text, "x.yaml")
+
+
+def test_variables_are_substituted_like_compose(tmp_path: Path) -> None:
+    path = tmp_path / "compose.yaml"
+    path.write_text(
+        "services:\n  a:\n    command: python -m m --rig ${RIG:-rig0} -o ${OUT} --x ${EMPTY-keep} $$HOME $NAME\n"
+    )
+    data = load_compose(path, {"OUT": "f.mcap", "EMPTY": "", "NAME": "n"})
+    assert data["services"] == {"a": {"command": "python -m m --rig rig0 -o f.mcap --x  $HOME n"}}
+    data = load_compose(path, {"RIG": "r7"})
+    assert "--rig r7 -o  --x keep" in data["services"]["a"]["command"]  # type: ignore[index]
+
+
+# ---------------------------------------------------------------- compose.yaml -> a plan
+
+
+def _plan(profile: str, *wanted: str) -> list[ComposeService]:
+    return select_services(compose_services(load_compose(env={})), profile, wanted)
+
+
+def test_the_sim_profile_starts_router_and_buses_first_and_every_service() -> None:
+    plan = _plan("sim")
+    names = [s.name for s in plan]
+    assert names[0] == "router"
+    assert {"can-force", "can-motor"} <= set(names)
+    assert set(names) >= {"sim", "camera", "force", "motor", "estimator", "controller", "recorder"}
+    assert names.index("sim") < names.index("force") and names.index("sim") < names.index("camera")
+    by_name = {s.name: s for s in plan}
+    assert by_name["camera"].args[:2] == ("--source", "sim")
+    assert "--rig" not in by_name["force"].args and "--connect" not in by_name["force"].args
+    assert "ws://127.0.0.1:54701/" in by_name["force"].args
+
+
+def test_the_real_profile_has_no_rig_and_uses_can0_and_opencv() -> None:
+    by_name = {s.name: s for s in _plan("real")}
+    assert "sim" not in by_name and "can-force" not in by_name
+    assert by_name["camera"].args[:2] == ("--source", "opencv")
+    for name in ("force", "motor"):
+        assert by_name[name].args[:4] == ("--can-interface", "socketcan", "--can-channel", "can0")
+
+
+def test_a_subset_pulls_in_what_it_depends_on() -> None:
+    assert [s.key for s in _plan("sim", "estimator")] == ["router", "estimator"]
+    assert [s.key for s in _plan("sim", "force")] == ["router", "can-force", "can-motor", "sim", "force-sim"]
+    assert [s.key for s in _plan("real", "camera")] == ["router", "camera-real"]
+
+
+def test_an_unknown_service_or_a_cycle_is_a_compose_error(tmp_path: Path) -> None:
+    with pytest.raises(ComposeError, match="no service 'nope' in profile real"):
+        _plan("real", "nope")
+    with pytest.raises(ComposeError, match="not in profile real"):
+        select_services(
+            [
+                ComposeService("a", "a", "service", "m", (), (), ("b",)),
+                ComposeService("b", "b", "service", "m", (), ("sim",), ()),
+            ],
+            "real",
+        )
+    path = tmp_path / "c.yaml"
+    path.write_text(
+        "services:\n  a:\n    command: python -m m\n    depends_on: [b]\n"
+        "  b:\n    command: python -m m\n    depends_on: [a]\n"
+    )
+    with pytest.raises(ComposeError, match="cycle: a -> b -> a"):
+        select_services(compose_services(load_compose(path, {})), "sim")
+    path.write_text("services:\n  a:\n    command: bash -c true\n")
+    with pytest.raises(ComposeError, match="python -m MODULE"):
+        compose_services(load_compose(path, {}))
+
+
+def test_up_list_prints_the_plan(capsys: pytest.CaptureFixture[str]) -> None:
+    assert launcher.main(["--list", "--profile", "real", "force"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert [line.split()[0] for line in out] == ["router", "force-real"]
+    assert "python -m services.force --can-interface socketcan --can-channel can0" in out[1]
+    assert launcher.main(["--list", "bogus"]) == 2
+
+
+# ---------------------------------------------------------------- slipgrip up, for real
+
+
+def _pids(output: str) -> list[int]:
+    return [int(pid) for pid in re.findall(r"alive \(pid (\d+)\)", output)]
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    return False
+
+
+def _run_up(processes: ProcessManager, tmp_path: Path, rig: str, *services: str) -> str:
+    env = {"SLIPGRIP_RECORDING": str(tmp_path / "up.mcap")}
+    proc = processes.python(
+        "-m", "services.cli", "up", "--profile", "sim", "--rig", rig,
+        "--log-dir", str(tmp_path / "logs"), *services, name="up", env=env,
+    )
+    proc.wait_for_output("all alive", timeout_s=120)
+    code = proc.stop(signal.SIGINT, timeout_s=60)
+    output = proc.output()
+    assert code == 0, output
+    return output
+
+
+def test_up_runs_a_subset_until_sigint_then_stops_everything_cleanly(
+    processes: ProcessManager, tmp_path: Path, rig_name: str
+) -> None:
+    output = _run_up(processes, tmp_path, rig_name, "estimator", "controller", "recorder")
+    for name in ("estimator", "controller", "recorder"):
+        assert re.search(rf"^  {name} +alive \(pid \d+\)$", output, re.M), output
+        assert re.search(rf"^  {name} +exit 0$", output, re.M), output
+    assert re.search(r"^  router +exit 0$", output, re.M)
+    assert re.search(r"^  router +tcp/127\.0\.0\.1:\d+$", output, re.M)
+    pids = _pids(output)
+    assert len(pids) == 3
+    assert all(_gone(pid) for pid in pids), "a service outlived slipgrip up"
+    assert (tmp_path / "up.mcap").stat().st_size > 0  # the recorder ran with the substituted -o
+    assert (tmp_path / "logs" / "controller.log").read_text()
+
+
+@pytest.mark.slow
+def test_up_the_whole_sim_profile(processes: ProcessManager, tmp_path: Path, rig_name: str) -> None:
+    output = _run_up(processes, tmp_path, rig_name)
+    for name in ("sim", "camera", "force", "motor", "estimator", "controller", "recorder"):
+        assert re.search(rf"^  {name} +exit 0$", output, re.M), output
+    assert re.search(r"^  can-force +CAN bus ws://127\.0\.0\.1:\d+/$", output, re.M)
+    assert all(_gone(pid) for pid in _pids(output))
+
+
+def test_up_reports_a_service_that_cannot_start(
+    processes: ProcessManager, tmp_path: Path, rig_name: str
+) -> None:
+    compose = tmp_path / "compose.yaml"
+    compose.write_text(
+        "services:\n"
+        "  router:\n    command: python -m common.transport\n    labels:\n      slipgrip.role: router\n"
+        "  estimator:\n    command: python -m services.estimator --no-such-flag\n"
+        "    depends_on: [router]\n"
+    )
+    proc = processes.python("-m", "services.cli", "up", "-f", str(compose), "--rig", rig_name, name="up")
+    code = proc.wait(timeout_s=60)
+    output = proc.output()
+    assert code == 1, output
+    assert "estimator (exited with code 2" in output
+    assert "--no-such-flag" in output
+    assert re.search(r"^  router +exit 0$", output, re.M)
 
 
 def _stubborn() -> int:
