@@ -280,23 +280,26 @@ def _gone(pid: int) -> bool:
     return False
 
 
-def _run_up(processes: ProcessManager, tmp_path: Path, rig: str, *services: str) -> str:
+def _run_up(
+    processes: ProcessManager, tmp_path: Path, rig: str, *services: str, sig: int = signal.SIGINT
+) -> str:
     env = {"SLIPGRIP_RECORDING": str(tmp_path / "up.mcap")}
     proc = processes.python(
         "-m", "services.cli", "up", "--profile", "sim", "--rig", rig,
         "--log-dir", str(tmp_path / "logs"), *services, name="up", env=env,
     )
     proc.wait_for_output("all alive", timeout_s=120)
-    code = proc.stop(signal.SIGINT, timeout_s=60)
+    code = proc.stop(sig, timeout_s=60)
     output = proc.output()
     assert code == 0, output
     return output
 
 
-def test_up_runs_a_subset_until_sigint_then_stops_everything_cleanly(
-    processes: ProcessManager, tmp_path: Path, rig_name: str
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_up_runs_a_subset_until_a_signal_then_stops_everything_cleanly(
+    processes: ProcessManager, tmp_path: Path, rig_name: str, sig: int
 ) -> None:
-    output = _run_up(processes, tmp_path, rig_name, "estimator", "controller", "recorder")
+    output = _run_up(processes, tmp_path, rig_name, "estimator", "controller", "recorder", sig=sig)
     for name in ("estimator", "controller", "recorder"):
         assert re.search(rf"^  {name} +alive \(pid \d+\)$", output, re.M), output
         assert re.search(rf"^  {name} +exit 0$", output, re.M), output
