@@ -93,6 +93,7 @@ class EstimatorService:
         self._template_images: list[np.ndarray] = []
         self._pending: deque[_Pending] = deque()
         self._last_frame: tuple[int, int] | None = None  # (seq, stamp) of the newest frame
+        self._expiry_queued = False
         self.dropped_too_old = 0
         self.dropped_duplicate = 0
         self.published = 0
@@ -136,7 +137,20 @@ class EstimatorService:
         self._resolve_pending()
 
     def on_tick(self) -> None:
-        self._resolve_pending()
+        """Time out the frames whose wrench is late; decided behind the work already queued.
+
+        The runtime runs a due timer before queued messages, so the wrench a frame waits
+        for may be in the queue when its deadline passes: the expiry is handed to
+        ``call_soon``, which runs after that wrench, and a frame times out only when no
+        wrench reached its stamp before the deadline and the queue was drained."""
+        assert self.rt is not None
+        if self._pending and self.rt.now_ns() >= self._pending[0].deadline_ns and not self._expiry_queued:
+            self._expiry_queued = True
+            self.rt.call_soon(self._expire_pending)
+
+    def _expire_pending(self) -> None:
+        self._expiry_queued = False
+        self._resolve_pending(expire=True)
 
     def on_frame(self, msg: Frame) -> None:
         if self._last_frame is not None and (
@@ -173,7 +187,9 @@ class EstimatorService:
         self._resolve_pending()
 
     # ------------------------------------------------------------------ output
-    def _resolve_pending(self) -> None:
+    def _resolve_pending(self, expire: bool = False) -> None:
+        """Publish the waiting frames whose wrench is there, in frame order; with
+        ``expire`` (only from the tick, see ``on_tick``) also those past their deadline."""
         if not self._pending:
             return
         assert self.rt is not None
@@ -181,7 +197,7 @@ class EstimatorService:
         while self._pending:
             p = self._pending[0]
             status, aligned = self.buffer.lookup(p.stamp_ns)
-            if status in (Lookup.WAIT, Lookup.EMPTY) and now < p.deadline_ns:
+            if status in (Lookup.WAIT, Lookup.EMPTY) and not (expire and now >= p.deadline_ns):
                 return  # frames resolve in order: the rest are newer still
             self._pending.popleft()
             if status is Lookup.OK:
