@@ -1,0 +1,307 @@
+"""Camera, wrench publisher, estimator and controller as real processes on loopback zenoh.
+
+The camera plays the rendered loading sequence (case.py) from PNG files at 30 fps; the
+wrench publisher (wrench_publisher.py) follows the load at 500 Hz, T0 being the stamp of
+frame 0. A test session records every payload on the rig exactly as received. Then:
+one estimate per frame, phi against the rendered truth, the current command's direction,
+and the recorded inputs replayed through the in-process runtime give bit-identical
+estimates and commands.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import signal
+import threading
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+import zenoh
+
+from common import keys
+from common.inprocess import InProcessBus
+from common.messages import CurrentCommand, Frame, SlipEstimate, Status, Wrench, decode, encode
+from services.controller.service import ControllerService, ControllerSettings
+from services.estimator.service import EstimatorService, EstimatorSettings
+from tests.conftest import (
+    ProcessManager,
+    ServiceProcess,
+    find_free_port,
+    loopback_config,
+    wait_until,
+)
+from tests.services.pipeline import case
+
+RATE_HZ = 500.0
+# Generous real-time bounds: on a shared machine a process may be held up for tens of
+# ms, and a frame that times out or an estimate that goes stale there would not in the
+# replay. The test is about the data path; the bounds' defaults are in the READMEs.
+MAX_WAIT_MS = 500.0
+STALE_AFTER_MS = 2000.0
+
+
+# ---------------------------------------------------------------------------- helpers
+
+
+@dataclass
+class Sample:
+    """One payload as the recorder received it."""
+
+    key: str  # relative to the rig
+    payload: bytes
+    recv_ns: int
+
+
+@dataclass
+class Recorder:
+    """Every sample on ``slipgrip/<rig>/**``, raw, in arrival order (callback: append only)."""
+
+    session: zenoh.Session
+    rig: str
+    samples: list[Sample] = field(default_factory=list)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __post_init__(self) -> None:
+        self._prefix = keys.prefix(self.rig) + "/"
+        self._sub = self.session.declare_subscriber(self._prefix + "**", self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        recv_ns = time.time_ns()
+        key = str(sample.key_expr)[len(self._prefix):]
+        with self._lock:
+            self.samples.append(Sample(key, sample.payload.to_bytes(), recv_ns))
+
+    def on(self, key: str) -> list[Sample]:
+        with self._lock:
+            return [s for s in self.samples if s.key == key]
+
+    def decoded(self, key: str, cls: type):
+        return [decode(s.payload, cls) for s in self.on(key)]
+
+    def count(self, key: str) -> int:
+        with self._lock:
+            return sum(1 for s in self.samples if s.key == key)
+
+    def last_status(self, service: str) -> Status | None:
+        got = self.on(keys.status_key(service))
+        return decode(got[-1].payload, Status) if got else None
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def alive(session: zenoh.Session, rig: str) -> set[str]:
+    """Names of the services whose liveliness token is up on ``rig``."""
+    found = set()
+    for reply in session.liveliness().get(f"{keys.prefix(rig)}/{keys.ALIVE}/*", timeout=1.0):
+        if reply.ok is not None:
+            found.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+    return found
+
+
+def wait_alive(session: zenoh.Session, rig: str, names: Iterable[str], procs: Iterable[ServiceProcess],
+               timeout_s: float = 20.0) -> None:
+    """Wait until every name in ``names`` is alive; fail early with the log of a process
+    that exited."""
+    want = set(names)
+    procs = list(procs)
+
+    def ready() -> bool:
+        for p in procs:
+            if not p.alive:
+                raise AssertionError(f"{p.args} exited ({p.popen.returncode}):\n{p.output()}")
+        return want <= alive(session, rig)
+
+    wait_until(ready, timeout_s, 0.05, what=f"{sorted(want)} alive on {rig}")
+
+
+def service_args(module: str, rig: str, endpoint: str, *flags: str) -> list[str]:
+    return ["-m", module, "--rig", rig, "--connect", endpoint, *flags]
+
+
+@dataclass
+class PipelineRun:
+    """What one process run of the sequence produced."""
+
+    frames: list[Sample]
+    wrenches: list[Sample]
+    slips: list[Sample]
+    commands: list[Sample]
+    logs: dict[str, str]
+
+
+def stop_all(procs: Iterable[ServiceProcess], sig: int = signal.SIGINT) -> dict[str, int]:
+    codes = {}
+    for p in procs:
+        codes[" ".join(p.args[1:3])] = p.stop(sig, timeout_s=5.0)
+    return codes
+
+
+# ---------------------------------------------------------------------------- the run
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory: pytest.TempPathFactory) -> Iterator[PipelineRun]:
+    tmp = tmp_path_factory.mktemp("pipeline")
+    frame_paths = case.write_frames(tmp / "frames")
+    rig = f"p{time.time_ns() % 10**12}"
+    endpoint = f"tcp/127.0.0.1:{find_free_port()}"
+    manager = ProcessManager(tmp)
+    with zenoh.open(loopback_config(listen=[endpoint], mode="router")), \
+            zenoh.open(loopback_config(connect=[endpoint])) as session:
+        recorder = Recorder(session, rig)
+        try:
+            est = manager.python(*service_args("services.estimator", rig, endpoint,
+                                                "--max-wait-ms", str(MAX_WAIT_MS)), name="estimator")
+            ctl = manager.python(*service_args("services.controller", rig, endpoint,
+                                                "--stale-after-ms", str(STALE_AFTER_MS)), name="controller")
+            wait_alive(session, rig, ["estimator", "controller"], [est, ctl])
+            pub = manager.python(*service_args("tests.services.pipeline.wrench_publisher", rig, endpoint,
+                                               "--rate-hz", str(RATE_HZ)), name="wrench")
+            wait_alive(session, rig, ["wrench_publisher"], [pub])
+            wait_until(lambda: recorder.count(keys.WRENCH) > 10, 5.0, what="the first wrenches")
+            cam = manager.python(*service_args("services.camera", rig, endpoint, "--source", "file",
+                                               "--path", str(tmp / "frames"), "--fps", str(case.FPS)),
+                                 name="camera")
+            assert cam.wait(timeout_s=60) == 0, cam.output()
+            n = recorder.count(keys.FRAME)
+            assert n >= len(frame_paths) - 1, f"{n} of {len(frame_paths)} frames reached the test"
+            # every frame answered (or as many as will be: the wait ends on a timeout)
+            with contextlib.suppress(AssertionError):  # what is missing is counted by the tests
+                wait_until(lambda: recorder.count(keys.SLIP) >= n, 10.0, what="an estimate per frame")
+            wait_until(lambda: _commands_caught_up(recorder), 5.0, what="the command of the last estimate")
+            logs = {p.args[2]: p.output() for p in (est, ctl, pub, cam)}
+            codes = stop_all([pub, ctl, est])
+            assert set(codes.values()) == {0}, (codes, logs)
+            yield PipelineRun(recorder.on(keys.FRAME), recorder.on(keys.WRENCH), recorder.on(keys.SLIP),
+                              recorder.on(keys.CURRENT_CMD), logs)
+        finally:
+            recorder.close()
+            leaked = [p for p in manager.started if p.alive]
+            for p in manager.started:
+                p.kill()
+            assert not leaked, f"processes left running: {[p.args for p in leaked]}"
+
+
+def _commands_caught_up(recorder: Recorder) -> bool:
+    slips = recorder.decoded(keys.SLIP, SlipEstimate)
+    if not slips:
+        return True
+    causes = {c.cause_stamp_ns for c in recorder.decoded(keys.CURRENT_CMD, CurrentCommand)}
+    return slips[-1].stamp_ns in causes
+
+
+def truth_of(slip: SlipEstimate) -> float:
+    """The phi the frame was rendered with (frame k pictures phi_at(k / fps))."""
+    return case.phi_at(slip.frame_seq / case.FPS)
+
+
+# ---------------------------------------------------------------------------- acceptance
+
+
+def test_every_frame_yields_an_estimate(pipeline: PipelineRun) -> None:
+    frames = [decode(s.payload, Frame) for s in pipeline.frames]
+    slips = [decode(s.payload, SlipEstimate) for s in pipeline.slips]
+    answered = {s.frame_seq for s in slips}
+    missing = [f.seq for f in frames if f.seq not in answered]
+    assert len(missing) <= 0.01 * len(frames), (missing, pipeline.logs["services.estimator"][-3000:])
+    assert [s.frame_seq for s in slips] == sorted(answered), "estimates out of frame order"
+    loaded = [s for s in slips if truth_of(s) >= 0.2]
+    assert len(loaded) > 60
+    invalid = [(s.frame_seq, s.reason) for s in loaded if not s.valid]
+    assert len(invalid) <= 0.01 * len(loaded), invalid
+
+
+def test_phi_matches_the_rendered_truth(pipeline: PipelineRun) -> None:
+    slips = [decode(s.payload, SlipEstimate) for s in pipeline.slips]
+    loaded = [s for s in slips if truth_of(s) >= 0.2 and s.valid]
+    err = np.array([abs(s.phi - truth_of(s)) for s in loaded])
+    assert np.median(err) < 0.02, np.median(err)
+    assert err.max() < 0.05, [(s.frame_seq, s.phi, truth_of(s)) for s in loaded if abs(s.phi - truth_of(s)) >= 0.05]
+
+
+def test_current_follows_the_load(pipeline: PipelineRun) -> None:
+    slips = [decode(s.payload, SlipEstimate) for s in pipeline.slips]
+    by_cause = {c.cause_stamp_ns: c.current_a for c in (decode(s.payload, CurrentCommand) for s in pipeline.commands)}
+    t_s = [s.frame_seq / case.FPS - case.T_NEUTRAL_S for s in slips]
+    currents = [by_cause[s.stamp_ns] for s in slips]
+    rising = [c for t, c in zip(t_s, currents, strict=True) if 1.0 < t < 2.5]
+    falling = [c for t, c in zip(t_s, currents, strict=True) if t > 3.8]
+    assert rising[-1] > rising[0], rising
+    assert falling[-1] < falling[0], falling
+
+
+# ---------------------------------------------------------------------------- in-process replay
+
+
+def run_inprocess_raw(inputs: list[tuple[int, str, bytes]], until_ns: int,
+                      rig: str = keys.DEFAULT_RIG) -> tuple[list[bytes], list[bytes]]:
+    """Publish ``(stamp_ns, key, payload)`` raw, each at its stamp, to the estimator and the
+    controller on an InProcessBus with the settings the processes ran with; the encoded SlipEstimates and CurrentCommands they publish, in order."""
+    inputs = sorted(inputs, key=lambda e: (e[0], e[1] != keys.FRAME))  # a frame first at a tie
+    out: dict[str, list[bytes]] = {keys.SLIP: [], keys.CURRENT_CMD: []}
+    with InProcessBus(start_ns=inputs[0][0] - 1_000_000) as bus:
+        bus.add(EstimatorService(EstimatorSettings(max_wait_ms=MAX_WAIT_MS)), rig=rig)
+        bus.add(ControllerService(ControllerSettings(stale_after_ms=STALE_AFTER_MS)), rig=rig)
+        probe = bus.runtime("probe", rig)
+        for key in out:
+            probe.subscribe_raw(keys.full_key(rig, key), lambda k, p, t, key=key: out[key].append(p))
+        feeder = bus.runtime("feeder", rig)
+        for stamp_ns, key, payload in inputs:
+            bus.run_until(max(stamp_ns, bus.now_ns))
+            feeder.publish_raw(keys.full_key(rig, key), payload)
+        bus.run_until(until_ns)
+    return out[keys.SLIP], out[keys.CURRENT_CMD]
+
+
+def frame_caused(commands: list[bytes], frame_stamps: set[int]) -> list[CurrentCommand]:
+    return [c for c in (decode(p, CurrentCommand) for p in commands) if c.cause_stamp_ns in frame_stamps]
+
+
+def test_inprocess_replay_is_bit_identical(pipeline: PipelineRun) -> None:
+    inputs = [(decode(s.payload, Frame).stamp_ns, keys.FRAME, s.payload) for s in pipeline.frames]
+    inputs += [(decode(s.payload, Wrench).stamp_ns, keys.WRENCH, s.payload) for s in pipeline.wrenches]
+    until_ns = max(t for t, _, _ in inputs) + 200_000_000
+    slips, commands = run_inprocess_raw(inputs, until_ns)
+    real_slips = [s.payload for s in pipeline.slips]
+    if slips != real_slips:
+        a = [decode(p, SlipEstimate) for p in real_slips]
+        b = [decode(p, SlipEstimate) for p in slips]
+        diff = [(x, y) for x, y in zip(a, b, strict=False) if encode(x) != encode(y)]
+        raise AssertionError(f"{len(a)} estimates from the processes, {len(b)} in-process; "
+                             f"first differences: {diff[:3]}")
+    frame_stamps = {decode(s.payload, Frame).stamp_ns for s in pipeline.frames}
+    real = frame_caused([s.payload for s in pipeline.commands], frame_stamps)
+    replayed = frame_caused(commands, frame_stamps)
+    assert len(real) == len(real_slips)
+    # seq counts the start-up commands too, whose number depends on how long the
+    # controller waited for its first estimate: compare the rest bit for bit, and the
+    # seq as a constant offset.
+    offsets = {r.seq - p.seq for r, p in zip(real, replayed, strict=True)}
+    assert len(offsets) == 1, offsets
+    assert [encode(dataclasses.replace(c, seq=0)) for c in real] == \
+        [encode(dataclasses.replace(c, seq=0)) for c in replayed]
+
+
+def test_replay_helper_sees_a_changed_input(pipeline: PipelineRun) -> None:
+    """The comparison above can fail: one wrench changed changes an estimate."""
+    frames = [decode(s.payload, Frame) for s in pipeline.frames[:30]]
+    target = frames[20].stamp_ns
+    inputs = [(f.stamp_ns, keys.FRAME, s.payload) for f, s in zip(frames, pipeline.frames, strict=False)]
+    for s in pipeline.wrenches:
+        w = decode(s.payload, Wrench)
+        if w.stamp_ns > frames[-1].stamp_ns + 50_000_000:
+            break
+        payload = s.payload
+        if abs(w.stamp_ns - target) < 3_000_000:
+            payload = encode(dataclasses.replace(w, force_n=(0.0, w.force_n[1] + 0.5, w.force_n[2])))
+        inputs.append((w.stamp_ns, keys.WRENCH, payload))
+    slips, _ = run_inprocess_raw(inputs, frames[-1].stamp_ns + 200_000_000)
+    real = [s.payload for s in pipeline.slips[:30]]
+    assert slips[:20] == real[:20]
+    assert slips[20] != real[20]
+
