@@ -1,0 +1,190 @@
+"""Bad input on every key the estimator and the controller subscribe, as real processes.
+
+Random bytes, messages of another type, wrong field types, missing fields, frames whose
+data does not match their size, NaN and infinities, vectors of the wrong or a huge
+length: no service crashes, each counts exactly what it was sent in the ``rejected`` of
+its Status, and each still answers good input afterwards.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from collections.abc import Callable
+
+import msgpack
+import numpy as np
+import zenoh
+
+from common import keys
+from common.messages import CurrentCommand, Frame, SlipEstimate, Status, Wrench, decode, encode
+from tests.conftest import ProcessManager, wait_until
+from tests.services.pipeline.test_processes import service_args, wait_alive
+
+T_NS = 1_800_000_000_000_000_000
+
+
+def pack(obj: object) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def wire(msg: object) -> dict:
+    """The wire map of a good message, to spoil one field at a time."""
+    return msgpack.unpackb(encode(msg), raw=False)  # type: ignore[arg-type]
+
+
+def spoilt(msg: object, **changes: object) -> bytes:
+    """``msg`` on the wire with fields changed; a change to ``...`` removes the field."""
+    m = wire(msg)
+    for name, value in changes.items():
+        if value is ...:
+            m.pop(name)
+        else:
+            m[name] = value
+    return pack(m)
+
+
+def common_garbage(rng: np.random.Generator) -> list[bytes]:
+    """Bad for any message type."""
+    return [
+        b"",
+        rng.bytes(1),
+        rng.bytes(64),
+        rng.bytes(100_000),
+        b"\xc1",  # never used in msgpack
+        pack([1, 2, 3]),
+        pack("a string"),
+        pack(42),
+        pack(None),
+        pack({}),
+        pack({"v": 1}),
+        pack({1: 2, b"seq": 3}),  # keys that are not str are ignored: then fields are missing
+    ]
+
+
+def good_frame() -> Frame:
+    return Frame(seq=0, stamp_ns=T_NS, width=4, height=3, encoding="mono8", data=bytes(12))
+
+
+def good_wrench() -> Wrench:
+    return Wrench(seq=0, stamp_ns=T_NS, force_n=(0.0, 1.0, -8.0), torque_nm=(0.0, 0.0, 0.0), status=0,
+                  valid=True)
+
+
+def good_slip() -> SlipEstimate:
+    return SlipEstimate(seq=0, stamp_ns=T_NS, phi=0.3, gamma=0.7, alpha=0.7, contact_radius_m=0.012,
+                        eccentricity=(0.0, 0.1), displacement_m=0.001, tangential_force_n=1.0,
+                        normal_force_n=8.0, valid=True, reason=None, frame_seq=0, wrench_skew_ns=0)
+
+
+def bad_frames(rng: np.random.Generator) -> list[bytes]:
+    f = good_frame()
+    nan = float("nan")
+    return [*common_garbage(rng),
+            encode(good_wrench()),  # another message type
+            spoilt(f, data=...), spoilt(f, width=...), spoilt(f, stamp_ns=...), spoilt(f, v=...),
+            spoilt(f, v=2), spoilt(f, seq=-1), spoilt(f, stamp_ns=1.5), spoilt(f, stamp_ns=nan),
+            spoilt(f, width="4"), spoilt(f, width=True), spoilt(f, data="x" * 12), spoilt(f, data=[0] * 12),
+            spoilt(f, encoding="rgb8"), spoilt(f, encoding=None),
+            spoilt(f, data=bytes(11)), spoilt(f, data=bytes(13)), spoilt(f, width=0, data=b""),
+            spoilt(f, width=-4), spoilt(f, width=320, height=240, data=bytes(76_799)),
+            spoilt(f, width=100_000, height=100_000, data=b""),  # over MAX_FRAME_PIXELS
+            spoilt(f, width=2048, height=2048, data=bytes(4 * 1024 * 1024 + 1)),  # huge and wrong
+            spoilt(f, width=2**63)]
+
+
+def bad_wrenches(rng: np.random.Generator) -> list[bytes]:
+    w = good_wrench()
+    nan, inf = float("nan"), float("inf")
+    return [*common_garbage(rng),
+            encode(good_frame()),  # another message type
+            spoilt(w, force_n=...), spoilt(w, torque_nm=...), spoilt(w, valid=...), spoilt(w, status=...),
+            spoilt(w, force_n=[0.0, 1.0]), spoilt(w, force_n=[0.0, 1.0, 2.0, 3.0]),
+            spoilt(w, force_n=[0.0] * 1_000_000), spoilt(w, force_n=[nan, 0.0, 0.0]),
+            spoilt(w, force_n=[0.0, inf, 0.0]), spoilt(w, torque_nm=[0.0, 0.0, -inf]),
+            spoilt(w, force_n=["0", 1.0, 2.0]), spoilt(w, force_n=1.0), spoilt(w, force_n={"x": 1.0}),
+            spoilt(w, valid=1), spoilt(w, status=0.5), spoilt(w, status=None), spoilt(w, seq=-3),
+            spoilt(w, seq=True)]
+
+
+def bad_slips(rng: np.random.Generator) -> list[bytes]:
+    s = good_slip()
+    nan = float("nan")
+    return [*common_garbage(rng),
+            encode(good_wrench()),  # another message type
+            spoilt(s, phi=...), spoilt(s, valid=...), spoilt(s, frame_seq=...), spoilt(s, eccentricity=...),
+            spoilt(s, phi=nan), spoilt(s, tangential_force_n=nan), spoilt(s, phi=float("inf")),
+            spoilt(s, valid=False, phi=float("-inf")), spoilt(s, phi="0.3"), spoilt(s, valid="yes"),
+            spoilt(s, eccentricity=[0.0]), spoilt(s, eccentricity=[0.0] * 500_000),
+            spoilt(s, reason=7), spoilt(s, wrench_skew_ns=0.5), spoilt(s, frame_seq=None)]
+
+
+class Statuses:
+    """The latest Status of each service on a rig (zenoh callback: decode and store)."""
+
+    def __init__(self, session: zenoh.Session, rig: str) -> None:
+        self._lock = threading.Lock()
+        self.latest: dict[str, Status] = {}
+        self._sub = session.declare_subscriber(f"{keys.prefix(rig)}/*/{keys.STATUS_SUFFIX}", self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        status = decode(sample.payload.to_bytes(), Status)
+        with self._lock:
+            self.latest[status.service] = status
+
+    def rejected(self, service: str) -> int | None:
+        with self._lock:
+            s = self.latest.get(service)
+        return None if s is None else s.rejected
+
+
+def test_bad_input_is_counted_and_survived(
+    processes: ProcessManager, zenoh_router: str, open_session: Callable[..., zenoh.Session], rig_name: str
+) -> None:
+    rng = np.random.default_rng(7)
+    sent = {keys.FRAME: bad_frames(rng), keys.WRENCH: bad_wrenches(rng), keys.SLIP: bad_slips(rng)}
+    for key, payloads in sent.items():  # each one really is rejected by decode
+        cls = keys.message_type_for(key)
+        for p in payloads:
+            try:
+                decode(p, cls)  # type: ignore[arg-type]
+            except ValueError:
+                continue
+            raise AssertionError(f"{key}: {p[:80]!r} decodes")
+    expected = {"estimator": len(sent[keys.FRAME]) + len(sent[keys.WRENCH]),
+                "controller": len(sent[keys.SLIP]) + len(sent[keys.WRENCH])}
+
+    session = open_session(connect=[zenoh_router])
+    statuses = Statuses(session, rig_name)
+    commands: list[CurrentCommand] = []
+    session.declare_subscriber(keys.full_key(rig_name, keys.CURRENT_CMD),
+                               lambda s: commands.append(decode(s.payload.to_bytes(), CurrentCommand)))
+    est = processes.python(*service_args("services.estimator", rig_name, zenoh_router), name="estimator")
+    ctl = processes.python(*service_args("services.controller", rig_name, zenoh_router), name="controller")
+    wait_alive(session, rig_name, ["estimator", "controller"], [est, ctl])
+    wait_until(lambda: statuses.rejected("estimator") == 0 and statuses.rejected("controller") == 0, 10.0,
+               what="a first status of both")
+
+    for key, payloads in sent.items():
+        for p in payloads:
+            session.put(keys.full_key(rig_name, key), p)
+
+    for name, count in expected.items():
+        wait_until(lambda name=name, count=count: statuses.rejected(name) == count, 15.0,
+                   what=f"{name} rejected == {count} (now {statuses.rejected(name)})")
+    assert est.alive and ctl.alive
+
+    # still working: a good frame gets an estimate (registering the template), and the
+    # controller answers that estimate with a command caused by the frame
+    frame = Frame.from_image(np.zeros((240, 320), np.uint8), T_NS + 1_000_000_000, seq=0)
+    session.put(keys.full_key(rig_name, keys.WRENCH), encode(good_wrench()))
+    session.put(keys.full_key(rig_name, keys.FRAME), encode(frame))
+    wait_until(lambda: any(c.cause_stamp_ns == frame.stamp_ns for c in commands), 10.0,
+               what="a command caused by the good frame")
+    assert est.alive and ctl.alive
+    assert statuses.rejected("estimator") == expected["estimator"]
+    assert statuses.rejected("controller") == expected["controller"]
+    assert est.stop(signal.SIGINT) == 0, est.output()
+    assert ctl.stop(signal.SIGINT) == 0, ctl.output()
+    for proc in (est, ctl):
+        assert "Traceback" not in proc.output(), proc.output()
