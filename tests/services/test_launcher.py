@@ -28,7 +28,7 @@ from services.launcher import (
     parse_yaml_subset,
     select_services,
 )
-from tests.conftest import ProcessManager
+from tests.conftest import ProcessManager, wait_until
 
 SELF_MODULE = "tests.services.test_launcher"
 
@@ -132,6 +132,37 @@ def test_names_must_be_unique(tmp_path: Path, rig_name: str) -> None:
             group.can_server("bus")
         with pytest.raises(KeyError, match="started: bus"):
             group.process("nothing")
+
+
+def _gone_or_zombie(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return True
+    return state in ("Z", "X")
+
+
+def test_services_die_with_a_launcher_killed_by_sigkill(processes: ProcessManager, rig_name: str) -> None:
+    script = (
+        "import sys, time\n"
+        "from services.launcher import ProcessGroup\n"
+        f"group = ProcessGroup(rig={rig_name!r})\n"
+        "group.start('controller', 'services.controller', [])\n"
+        "group.wait_alive(['controller'], 30)\n"
+        "print('pids', group.process('router').pid, group.process('controller').pid, flush=True)\n"
+        "time.sleep(600)\n"
+    )
+    launcher_proc = processes.python("-c", script, name="launcher")
+    launcher_proc.wait_for_output("pids ", timeout_s=60)
+    pids = [int(p) for p in launcher_proc.output().split("pids ")[1].split()[:2]]
+    launcher_proc.kill()  # SIGKILL: no stop_all; PR_SET_PDEATHSIG must end them
+    try:
+        wait_until(lambda: all(_gone_or_zombie(pid) for pid in pids), timeout_s=15,
+                   what="router and controller to exit after their launcher was killed")
+    finally:
+        for pid in pids:  # a failed test must not leave them behind
+            if not _gone_or_zombie(pid):
+                os.kill(pid, signal.SIGKILL)
 
 
 # ---------------------------------------------------------------- the YAML subset
