@@ -97,11 +97,16 @@ def grip_step(
     return limit_grip_force(proposed, grip_force_n, dt_s, settings)
 
 
+#: the phi error assumed for an estimate that does not say its own (phi_std)
+REFERENCE_PHI_STD = 0.02
+
+
 class FrictionEstimator:
     """mu_hat from a stream of measurements mu = f_l / (phi f_n), in the log domain.
 
-    The error of log(mu) is about sigma_phi / phi, so a measurement weighs phi^2
-    (inverse variance): the ill-conditioned ones at small phi barely count. Past
+    The error of log(mu) is about sigma_phi / phi, so a measurement weighs
+    (phi / sigma_phi)^2 (inverse variance): the ill-conditioned ones, at small phi
+    or small loads, barely count. Past
     weights decay by ``1 - beta`` per update, so in the steady state mu_hat moves
     by a fraction beta of each new error (beta = k_d phi_d, the loop gain of the
     normalised law) and still follows a friction that changes.
@@ -119,18 +124,23 @@ class FrictionEstimator:
         self.beta = beta
         self.measurements = 0
         self._log_mu: float | None = None if prior is None else math.log(prior)
-        self._weight = 0.0 if prior is None else prior_phi**2
+        self._weight = 0.0 if prior is None else (prior_phi / REFERENCE_PHI_STD) ** 2
 
     @property
     def mu_hat(self) -> float | None:
         return None if self._log_mu is None else math.exp(self._log_mu)
 
-    def update(self, mu_measured: float, phi: float) -> float:
-        """Fold one measurement in; returns the new mu_hat. Raises ValueError for mu <= 0."""
+    def update(self, mu_measured: float, phi: float, phi_std: float | None = None) -> float:
+        """Fold one measurement in; returns the new mu_hat. Raises ValueError for mu <= 0.
+
+        The weight is (phi / phi_std)^2 when the estimate's error is known (the
+        inverse variance of log mu), else phi^2 / REFERENCE_PHI_STD^2.
+        """
         if not (mu_measured > 0 and math.isfinite(mu_measured) and phi > 0):
             raise ValueError(f"mu_measured = {mu_measured!r}, phi = {phi!r}: need both > 0")
         self.measurements += 1
-        w = phi * phi
+        std = phi_std if phi_std is not None and phi_std > 0 else REFERENCE_PHI_STD
+        w = (phi / std) ** 2
         self._weight = (1.0 - self.beta) * self._weight + w
         x = math.log(mu_measured)
         if self._log_mu is None:

@@ -90,15 +90,49 @@ def displacement_from_eccentricity(
     raise ValueError(f"eccentricity model {model!r}: must be 'exact' or 'linear'")
 
 
+def alpha_slope(phi: float) -> float:
+    """d alpha / d phi: 1/9 at phi = 0, growing without bound towards phi = 1."""
+    if phi < 1e-4:
+        return 1.0 / 9.0 + phi * 8.0 / 81.0  # series: alpha = 2/3 + phi/9 + 4 phi^2/81 + ...
+    if phi >= 1.0:
+        return math.inf
+    b = displacement_bracket(phi)
+    db = (2.0 / 3.0) * (1.0 - phi) ** (-1.0 / 3.0)
+    return (db * phi - b) / (phi * phi)
+
+
+def phi_uncertainty(
+    phi: float,
+    alpha: float,
+    displacement_m: float,
+    tangential_force_n: float,
+    displacement_noise_m: float,
+    force_noise_n: float,
+) -> float:
+    """One-sigma error of phi from the noise of delta and f_l, propagated through the inversion.
+
+    sigma_alpha / alpha = hypot(sigma_delta / delta, sigma_f / f_l), and
+    sigma_phi = sigma_alpha / (d alpha / d phi). Near phi = 0 the slope is 1/9,
+    so small loads (small delta, small f_l) give estimates worth little: this is
+    what lets a consumer weigh them (physics notes, "Conditioning").
+    """
+    if not (displacement_m > 0 and tangential_force_n > 0):
+        return math.inf
+    rel = math.hypot(displacement_noise_m / displacement_m, force_noise_n / tangential_force_n)
+    return alpha * rel / alpha_slope(max(phi, 0.0))
+
+
 @dataclass(frozen=True)
 class SlipResult:
-    """One slip-margin estimate. ``phi`` is NaN when ``valid`` is False."""
+    """One slip-margin estimate. ``phi`` is NaN when ``valid`` is False; ``phi_std``
+    is its one-sigma error (inf when unknown)."""
 
     phi: float
     alpha: float
     displacement_m: float
     valid: bool
     reason: str | None
+    phi_std: float = math.inf
 
     @property
     def gamma(self) -> float:
@@ -118,8 +152,12 @@ def estimate_from_displacement(
     *,
     min_tangential_force_n: float = DEFAULT_MIN_TANGENTIAL_FORCE_N,
     alpha_tolerance: float = DEFAULT_ALPHA_TOLERANCE,
+    displacement_noise_m: float = 0.0,
+    force_noise_n: float = 0.0,
 ) -> SlipResult:
     """phi from a displacement, a contact radius and a tangential force.
+
+    ``displacement_noise_m`` and ``force_noise_n`` (one sigma) give ``phi_std``.
 
     Invalid (with the reason) for non-finite input, a non-positive radius, a
     force below the floor, alpha below 2/3 - tolerance or alpha above 1.
@@ -136,7 +174,9 @@ def estimate_from_displacement(
         return _invalid("alpha_below_range", alpha, displacement_m)
     if alpha > ALPHA_MAX:
         return _invalid("alpha_above_range", alpha, displacement_m)
-    return SlipResult(phi_of_alpha(alpha), alpha, displacement_m, True, None)
+    phi = phi_of_alpha(alpha)
+    std = phi_uncertainty(phi, alpha, displacement_m, tangential_force_n, displacement_noise_m, force_noise_n)
+    return SlipResult(phi, alpha, displacement_m, True, None, std)
 
 
 def estimate_slip(
@@ -149,6 +189,8 @@ def estimate_slip(
     *,
     min_tangential_force_n: float = DEFAULT_MIN_TANGENTIAL_FORCE_N,
     alpha_tolerance: float = DEFAULT_ALPHA_TOLERANCE,
+    displacement_noise_m: float = 0.0,
+    force_noise_n: float = 0.0,
 ) -> SlipResult:
     """phi from the eccentricity (e_x, e_y), the contact radius and the tangential force (eq. 19).
 
@@ -166,4 +208,6 @@ def estimate_slip(
         finger,
         min_tangential_force_n=min_tangential_force_n,
         alpha_tolerance=alpha_tolerance,
+        displacement_noise_m=displacement_noise_m,
+        force_noise_n=force_noise_n,
     )

@@ -138,6 +138,9 @@ class SlipEstimate(Message):
     reason: str | None = None
     frame_seq: int
     wrench_skew_ns: int
+    # slipgrip addition to the contract (optional; None when unknown): the one-sigma
+    # error of phi from the measurement noise, see common.estimation.phi_uncertainty
+    phi_std: float | None = None
 
     NAN_OK: ClassVar[frozenset[str]] = frozenset(
         {

@@ -101,6 +101,7 @@ class GripController:
         tangential_force_n: float,
         now_ns: int,
         normal_force_n: float = math.nan,
+        phi_std: float | None = None,
     ) -> Decision:
         """One control step for one slip estimate measured at ``stamp_ns``.
 
@@ -125,7 +126,7 @@ class GripController:
         if s.law == "feedforward":
             mu_measured = friction_estimate(tangential_force_n, phi, f_n)
             if mu_measured is not None and phi >= MIN_PHI_FOR_FRICTION:
-                self.mu_hat = self.friction.update(mu_measured, phi)
+                self.mu_hat = self.friction.update(mu_measured, phi, phi_std)
             load = self.load_n if self.load_n is not None else tangential_force_n
             target = self._feedforward_target_n(load)
             if target is not None:

@@ -85,7 +85,8 @@ class ControllerService:
         assert self.rt is not None
         self.estimates_seen += 1
         decision = self.core.on_estimate(
-            msg.phi, msg.valid, msg.stamp_ns, msg.tangential_force_n, self.rt.now_ns(), msg.normal_force_n
+            msg.phi, msg.valid, msg.stamp_ns, msg.tangential_force_n, self.rt.now_ns(), msg.normal_force_n,
+            msg.phi_std,
         )
         if decision.hold_reason:
             log.debug("holding %.3f N: %s", decision.grip_force_n, decision.hold_reason)

@@ -50,6 +50,10 @@ class EstimatorSettings:
     template_frames: int = 10
     template_file: str | None = None
     wrench_buffer: int = 4096
+    # one-sigma measurement noise, for phi_std: the dot is located to about 0.005 px
+    # per frame at 2 grey levels of noise (docs/vision.md); the force to a few mN
+    displacement_noise_px: float = 0.005
+    force_noise_n: float = 0.003
 
     def __post_init__(self) -> None:
         if not self.max_skew_ms > 0:
@@ -58,6 +62,11 @@ class EstimatorSettings:
             raise ConfigError(f"max_wait_ms = {self.max_wait_ms!r}: must be >= 0")
         if not 1 <= self.template_frames <= 10_000:
             raise ConfigError(f"template_frames = {self.template_frames!r}: must be in [1, 10000]")
+        if not (self.displacement_noise_px >= 0 and self.force_noise_n >= 0):
+            raise ConfigError(
+                f"displacement_noise_px = {self.displacement_noise_px!r}, force_noise_n = "
+                f"{self.force_noise_n!r}: both must be >= 0"
+            )
 
 
 @dataclass
@@ -219,7 +228,11 @@ class EstimatorService:
         rig = self.settings.rig
         f_l = math.hypot(w.force_n[0], w.force_n[1])
         a_m = self._radius_m(p.measurement)
-        r: SlipResult = estimate_slip(p.ecc[0], p.ecc[1], a_m, f_l, rig.finger, rig.vision.eccentricity)
+        r: SlipResult = estimate_slip(
+            p.ecc[0], p.ecc[1], a_m, f_l, rig.finger, rig.vision.eccentricity,
+            displacement_noise_m=self.settings.displacement_noise_px / rig.vision.pixels_per_m,
+            force_noise_n=self.settings.force_noise_n,
+        )
         self._publish(
             SlipEstimate(
                 stamp_ns=p.stamp_ns,
@@ -235,6 +248,7 @@ class EstimatorService:
                 reason=r.reason,
                 frame_seq=p.frame_seq,
                 wrench_skew_ns=w.skew_ns,
+                phi_std=r.phi_std if r.valid and math.isfinite(r.phi_std) else None,
             )
         )
 
@@ -282,6 +296,10 @@ def add_estimator_args(parser: argparse.ArgumentParser) -> None:
                    help="neutral frames averaged into the template (%(default)s)")
     g.add_argument("--template", default=None, metavar="FILE",
                    help="a neutral image to use as the template instead of the first frames")
+    g.add_argument("--displacement-noise-px", type=float, default=d.displacement_noise_px,
+                   help="one-sigma noise of the measured displacement, for phi_std (%(default)s px)")
+    g.add_argument("--force-noise-n", type=float, default=d.force_noise_n,
+                   help="one-sigma noise of the tangential force, for phi_std (%(default)s N)")
 
 
 def estimator_settings(args: argparse.Namespace, rig: RigSettings) -> EstimatorSettings:
@@ -292,4 +310,6 @@ def estimator_settings(args: argparse.Namespace, rig: RigSettings) -> EstimatorS
         max_wait_ms=args.max_wait_ms,
         template_frames=args.template_frames,
         template_file=args.template,
+        displacement_noise_px=args.displacement_noise_px,
+        force_noise_n=args.force_noise_n,
     )

@@ -52,8 +52,11 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         scn = load_scenario(args.scenario, args)
+        # with CAN devices the finger starts untouched: the force service tares on the
+        # unloaded sensor and the controller's start-up grip closes the gripper
+        initial = scn.initial_grip_force_n if args.devices == "direct" else 1e-3
         settings = RigSimSettings(
-            model=scn.model, load=scn.load, initial_grip_force_n=scn.initial_grip_force_n,
+            model=scn.model, load=scn.load, initial_grip_force_n=initial,
             devices=args.devices, start_on_query=args.start_on_query, seed=scn.seed,
             truth_rate_hz=args.truth_rate_hz, physics_rate_hz=args.physics_rate_hz,
         )

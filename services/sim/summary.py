@@ -137,6 +137,8 @@ def summarize(
             if key == keys.SIM_TRUTH:
                 tr = decode(m.payload, SimTruth)
                 t = (tr.stamp_ns - start_ns) * 1e-9
+                if t > duration_s:
+                    continue
                 truth_t.append(t)
                 truth_phi.append(tr.phi)
                 truth_grip.t.append(t)
@@ -146,6 +148,8 @@ def summarize(
                 was_sliding = tr.gross_slip
             elif key == keys.SLIP:
                 est = decode(m.payload, SlipEstimate)
+                if not 0.0 <= (est.stamp_ns - start_ns) * 1e-9 <= duration_s:
+                    continue
                 frames += 1
                 if est.valid:
                     slip_t.append((est.stamp_ns - start_ns) * 1e-9)

@@ -123,3 +123,18 @@ def test_alpha_just_below_two_thirds_is_noise_not_clamped():
     delta = (2 / 3 - 0.005) * (6 - 3 * nu) * f_l / (16 * g * a)
     r = estimate_from_displacement(delta, a, f_l, PAPER)
     assert r.valid and r.phi < 0  # reported as measured, not set to 0
+
+
+def test_phi_uncertainty_grows_at_small_loads():
+    from common.estimation import alpha_slope, phi_uncertainty
+
+    assert alpha_slope(0.0) == pytest.approx(1 / 9)
+    assert alpha_slope(0.5) == pytest.approx((alpha_of_phi(0.5 + 1e-6) - alpha_of_phi(0.5 - 1e-6)) / 2e-6, rel=1e-5)
+    f_g, mu = 8.0, 0.5
+    a = contact_radius_m(f_g, PAPER)
+    small = phi_uncertainty(0.02, alpha_of_phi(0.02), displacement_m(0.02, mu, f_g, PAPER), 0.08, 1.4e-6, 0.003)
+    working = phi_uncertainty(0.2, alpha_of_phi(0.2), displacement_m(0.2, mu, f_g, PAPER), 0.8, 1.4e-6, 0.003)
+    assert small > 10 * working
+    r = estimate_slip(0.0, eccentricity_of_offset(displacement_m(0.2, mu, f_g, PAPER) / a), a, 0.8, PAPER,
+                      displacement_noise_m=1.4e-6, force_noise_n=0.003)
+    assert r.phi_std == pytest.approx(working, rel=1e-6)

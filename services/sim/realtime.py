@@ -1,0 +1,166 @@
+"""A scenario in real time with every process: the multi-process path of ``slipgrip scenario``.
+
+Start order, and why:
+1. a zenoh router and two loopback CAN buses (one per device, so the pure-Python
+   bus server relays each frame to two clients only);
+2. the rig (world, simulated force board, simulated drive), holding its
+   scenario clock, and the recorder, so it hears everything that follows;
+3. the force service, which tares on its first samples: the finger is not
+   touched yet, so the tare is the unloaded sensor, as on a real rig;
+4. once the first wrench is out (the tare is done): motor, camera, estimator
+   and controller; the controller's start-up grip closes the gripper;
+5. when every service is alive, ``sim/start`` starts the load profile.
+At the end every process is stopped with SIGINT (the recorder finishes its file)
+and any exit code other than 0 is an error naming the process and its log.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from common import keys
+from common.errors import SlipgripError
+from common.messages import SimTruth, decode
+from common.runtime import query
+from services.launcher import ProcessGroup
+from services.sim.scenario_config import Scenario
+
+log = logging.getLogger(__name__)
+
+STARTUP_TIMEOUT_S = 60.0
+
+
+def _rig_args(scn: Scenario) -> list[str]:
+    args = [
+        "--scenario", scn.source or scn.name,
+        "--mu", repr(scn.model.mu),
+        "--load-profile", scn.load.text(),
+        "--seed", str(scn.seed),
+        "--duration", repr(scn.duration_s),
+        "--rig-youngs-modulus-pa", repr(scn.model.finger.youngs_modulus_pa),
+    ]
+    return args
+
+
+def _controller_args(scn: Scenario) -> list[str]:
+    c, s = scn.controller, scn.controller.control
+    args = [
+        "--law", s.law, "--gain", repr(s.gain), "--phi-target", repr(s.phi_target),
+        "--min-grip-force-n", repr(s.min_grip_force_n), "--max-grip-force-n", repr(s.max_grip_force_n),
+        "--max-rate-n-per-s", repr(s.max_rate_n_per_s),
+        "--initial-grip-force-n", repr(c.initial_grip_force_n), "--max-current-a", repr(c.max_current_a),
+        "--load-lead-ms", repr(c.load_lead_ms),
+    ]
+    if c.mu_prior is not None:
+        args += ["--mu-prior", repr(c.mu_prior)]
+    return args
+
+
+def _estimator_args(scn: Scenario) -> list[str]:
+    f, v = scn.estimator_rig.finger, scn.estimator_rig.vision
+    return [
+        "--youngs-modulus-pa", repr(f.youngs_modulus_pa), "--poisson-ratio", repr(f.poisson_ratio),
+        "--finger-radius-m", repr(f.radius_m), "--pixels-per-m", repr(v.pixels_per_m),
+    ]
+
+
+def _camera_args(scn: Scenario) -> list[str]:
+    c = scn.camera
+    return ["--source", "sim", "--fps", repr(c.fps), "--pixels-per-m", repr(c.pixels_per_m),
+            "--noise-std", repr(c.noise_std), "--blur-px", repr(c.blur_px), "--seed", str(scn.seed)]
+
+
+class _Watch:
+    """The latest truth and the first wrench, from the group's session (callbacks only store)."""
+
+    def __init__(self) -> None:
+        self.truth: SimTruth | None = None
+        self.wrench_seen = threading.Event()
+
+    def on_truth(self, sample: zenoh.Sample) -> None:
+        try:
+            self.truth = decode(sample.payload.to_bytes(), SimTruth)
+        except Exception:  # a bad truth is not ours to judge here
+            return
+
+    def on_wrench(self, sample: zenoh.Sample) -> None:
+        self.wrench_seen.set()
+
+
+def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tuple[int, float]:
+    """Run ``scn`` with every process; returns (scenario start ns, wall seconds)."""
+    from services.sim.scenario import Progress
+
+    wall0 = time.monotonic()
+    log_dir = out_mcap.with_name(out_mcap.stem + "-logs")
+    watch = _Watch()
+    stop = threading.Event()
+    with ProcessGroup(log_dir=log_dir) as group:
+        group.start_router()
+        force_bus = group.can_server("force-bus")
+        motor_bus = group.can_server("motor-bus")
+        group.start("sim", "services.sim", [
+            *_rig_args(scn), "--devices", "can", "--start-on-query",
+            "--force-can-interface", force_bus.interface, "--force-can-channel", force_bus.channel,
+            "--motor-can-interface", motor_bus.interface, "--motor-can-channel", motor_bus.channel,
+        ])
+        group.start("recorder", "services.recorder", ["-o", str(out_mcap)])
+        session = group.session
+        subs = [
+            session.declare_subscriber(keys.full_key(group.rig, keys.SIM_TRUTH), watch.on_truth),
+            session.declare_subscriber(keys.full_key(group.rig, keys.WRENCH), watch.on_wrench),
+        ]
+        try:
+            group.wait_alive(["sim", "recorder"], timeout_s=STARTUP_TIMEOUT_S)
+            group.start("force", "services.force", [*force_bus.args, "--rate-hz", "500"])
+            group.wait_alive(["force"], timeout_s=STARTUP_TIMEOUT_S)
+            if not watch.wrench_seen.wait(STARTUP_TIMEOUT_S):
+                raise SlipgripError(f"no wrench from the force service in {STARTUP_TIMEOUT_S:g} s; "
+                                    f"see {group.log_path('force')}")
+            group.start("motor", "services.motor", [
+                *motor_bus.args, "--rate-hz", "100", "--max-current-a", repr(scn.controller.max_current_a),
+            ])
+            group.start("camera", "services.camera", _camera_args(scn))
+            group.start("estimator", "services.estimator", _estimator_args(scn))
+            group.start("controller", "services.controller", _controller_args(scn))
+            group.wait_alive(["motor", "camera", "estimator", "controller"], timeout_s=STARTUP_TIMEOUT_S)
+            reply = json.loads(query(session, keys.full_key(group.rig, "sim/start"), timeout_s=5.0))
+            start_ns = int(reply["start_ns"])
+            bar = Progress(f"[{scn.name} real time]", scn.duration_s, progress)
+            t0 = time.monotonic()
+            while not stop.wait(0.25):
+                t = time.monotonic() - t0
+                tr = watch.truth
+                extra = (f"phi {min(tr.phi, 9.99):5.3f}  f_g {tr.grip_force_n:6.2f} N  f_l {tr.load_force_n:5.2f} N"
+                         if tr is not None else "")
+                bar.update(min(t, scn.duration_s), extra)
+                if t >= scn.duration_s:
+                    break
+                if group.exited():
+                    raise SlipgripError(f"a service stopped during the run: {group.exited()}; logs in {log_dir}")
+            bar.done()
+        finally:
+            for sub in subs:
+                sub.undeclare()
+            # the recorder first, so the recording ends with the scenario and not with
+            # the drive being switched off under a held object
+            recorder = group.process("recorder")
+            if recorder.poll() is None:
+                recorder.send_signal(signal.SIGINT)
+                try:
+                    recorder.wait(10.0)
+                except subprocess.TimeoutExpired:
+                    log.warning("recorder did not stop within 10 s; the group will escalate")
+            codes = group.stop_all()
+    bad = {name: code for name, code in codes.items() if code not in (0, None)}
+    if bad:
+        raise SlipgripError(f"services did not stop cleanly: {bad}; logs in {log_dir}")
+    return start_ns, time.monotonic() - wall0
