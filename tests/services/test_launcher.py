@@ -312,7 +312,12 @@ def _gone(pid: int) -> bool:
 
 
 def _run_up(
-    processes: ProcessManager, tmp_path: Path, rig: str, *services: str, sig: int = signal.SIGINT
+    processes: ProcessManager,
+    tmp_path: Path,
+    rig: str,
+    *services: str,
+    sig: int = signal.SIGINT,
+    whole_group: bool = False,
 ) -> str:
     env = {"SLIPGRIP_RECORDING": str(tmp_path / "up.mcap")}
     proc = processes.python(
@@ -320,6 +325,8 @@ def _run_up(
         "--log-dir", str(tmp_path / "logs"), *services, name="up", env=env,
     )
     proc.wait_for_output("all alive", timeout_s=120)
+    if whole_group:  # what Ctrl-C at a terminal does: SIGINT to the foreground group
+        os.killpg(proc.pid, sig)
     code = proc.stop(sig, timeout_s=60)
     output = proc.output()
     assert code == 0, output
@@ -343,9 +350,8 @@ def test_up_runs_a_subset_until_a_signal_then_stops_everything_cleanly(
     assert (tmp_path / "logs" / "controller.log").read_text()
 
 
-@pytest.mark.slow
-def test_up_the_whole_sim_profile(processes: ProcessManager, tmp_path: Path, rig_name: str) -> None:
-    output = _run_up(processes, tmp_path, rig_name)
+def test_up_the_whole_sim_profile_stops_cleanly_on_ctrl_c(processes: ProcessManager, tmp_path: Path, rig_name: str) -> None:
+    output = _run_up(processes, tmp_path, rig_name, whole_group=True)
     for name in ("sim", "camera", "force", "motor", "estimator", "controller", "recorder"):
         assert re.search(rf"^  {name} +exit 0$", output, re.M), output
     assert re.search(r"^  can-force +CAN bus ws://127\.0\.0\.1:\d+/$", output, re.M)
