@@ -86,6 +86,33 @@ def _accepts_tcp(port: int) -> bool:
         return False
 
 
+def _listens_on(pid: int, port: int) -> bool:
+    """Whether process ``pid`` itself holds a socket listening on 127.0.0.1:``port``
+    (so a stranger that took the port in the meantime does not count). Reads
+    /proc/net/tcp and /proc/PID/fd; where /proc is missing, whether the port accepts."""
+    try:
+        table = Path("/proc/net/tcp").read_text().splitlines()[1:]
+    except OSError:
+        return _accepts_tcp(port)
+    inodes = set()
+    for row in table:
+        fields = row.split()
+        local, state, inode = fields[1], fields[3], fields[9]
+        if state == "0A" and local == f"0100007F:{port:04X}":  # LISTEN on 127.0.0.1
+            inodes.add(f"socket:[{inode}]")
+    if not inodes:
+        return False
+    try:
+        fds = os.listdir(f"/proc/{pid}/fd")
+    except OSError:
+        return False
+    for fd in fds:
+        with contextlib.suppress(OSError):
+            if os.readlink(f"/proc/{pid}/fd/{fd}") in inodes:
+                return True
+    return False
+
+
 def _die_with_parent() -> None:
     """In the child, before exec: SIGTERM when the parent thread dies (Linux only), so a
     launcher killed with SIGKILL leaves no service behind."""
@@ -205,20 +232,24 @@ class ProcessGroup:
         if self._router is not None:
             raise RuntimeError(f"the router runs already on {self._router}")
         errors: list[str] = []
-        for attempt in range(ROUTER_ATTEMPTS):
+        for _ in range(ROUTER_ATTEMPTS):
             port = _free_port()
             endpoint = f"tcp/127.0.0.1:{port}"
-            name = ROUTER if attempt == 0 else f"{ROUTER}-{attempt}"
-            proc = self._spawn(name, "common.transport", ["--listen", endpoint])
+            proc = self._spawn(ROUTER, "common.transport", ["--listen", endpoint])
             deadline = time.monotonic() + ROUTER_START_TIMEOUT_S
-            while proc.poll() is None and time.monotonic() < deadline and not _accepts_tcp(port):
+            while (
+                proc.poll() is None
+                and time.monotonic() < deadline
+                and not _listens_on(proc.pid, port)
+            ):
                 time.sleep(POLL_S)
-            if proc.poll() is None and _accepts_tcp(port):
+            if proc.poll() is None and _listens_on(proc.pid, port) and _accepts_tcp(port):
                 self._router = endpoint
                 log.info("zenoh router on %s (pid %s)", endpoint, proc.pid)
                 return endpoint
-            self._stop_entry(self._entry(name), 2.0)
-            errors.append(f"{endpoint}: {self._describe(self._entry(name))}")
+            entry = self._entries.pop()  # the failed router: gone, its name free again
+            self._stop_entry(entry, 2.0)
+            errors.append(f"{endpoint}: {self._describe(entry)}")
         raise ServiceStartError("the zenoh router did not start:\n" + "\n".join(errors))
 
     def start(

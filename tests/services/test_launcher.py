@@ -96,6 +96,23 @@ def test_wait_alive_times_out_naming_the_missing_service_and_its_log(
     assert group.process("board").poll() == 0  # SIGINT at the end of the with
 
 
+def test_the_router_does_not_take_a_port_someone_else_listens_on(
+    tmp_path: Path, rig_name: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import socket
+
+    with socket.socket() as squatter:
+        squatter.bind(("127.0.0.1", 0))
+        squatter.listen()
+        taken = squatter.getsockname()[1]
+        ports = iter([taken, taken, taken])
+        monkeypatch.setattr(launcher, "_free_port", lambda: next(ports))
+        with ProcessGroup(rig=rig_name, log_dir=tmp_path) as group, pytest.raises(ServiceStartError) as info:
+            group.start_router()
+        assert group.names == []  # the failed routers are stopped and forgotten
+    assert str(info.value).count(f"tcp/127.0.0.1:{taken}: --- router (exited with code") == 3
+
+
 def test_an_exception_in_the_with_leaves_no_process(tmp_path: Path, rig_name: str) -> None:
     with pytest.raises(KeyError), ProcessGroup(rig=rig_name, log_dir=tmp_path) as group:
         group.start("controller", "services.controller", [])
