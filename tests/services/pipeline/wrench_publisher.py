@@ -7,13 +7,13 @@ of frame seq 0, refined by the stamps of the later frames: see SceneClock) and
 publishes on ``force/wrench`` a Wrench stamped with its own clock (CLOCK_REALTIME ns,
 sample k at start + k / rate) whose force is ``case.wrench_force`` of the scene time at
 that stamp; before the first frame, the unloaded wrench ``case.wrench_force(0)``. With
-``--constant`` it ignores frames and publishes the unloaded wrench throughout (the
-latency benchmark).
+``--constant-scene-s S`` it ignores frames and publishes the wrench of scene time S
+throughout (the latency benchmark).
 
 Sample k is published once the frame captured at or after its stamp is known (so the
 load at a frame's stamp is computed from that frame's own stamp), at most
 ``--max-hold-ms`` (100) late, and at once before the first frame and with
-``--constant``; after a stall, the samples owed go out at once, as a sensor's
+``--constant-scene-s``; after a stall, the samples owed go out at once, as a sensor's
 buffered samples would (more than MAX_BURST owed are skipped). It declares the liveliness token
 ``slipgrip/<rig>/alive/wrench_publisher`` once subscribed and publishing, and stops
 cleanly (exit 0) on SIGINT or SIGTERM.
@@ -105,7 +105,8 @@ def run(args: argparse.Namespace, stop: threading.Event, wake: threading.Event) 
     encoding = zenoh.Encoding("application/msgpack")
     with zenoh.open(zenoh_config_from_args(args)) as session:
         sub = None
-        if not args.constant:
+        constant = args.constant_scene_s is not None
+        if not constant:
             sub = session.declare_subscriber(keys.full_key(args.rig, keys.FRAME), clock.on_frame)
         pub = session.declare_publisher(keys.full_key(args.rig, keys.WRENCH), encoding=encoding)
         token = session.liveliness().declare_token(keys.alive_key(args.rig, SERVICE))
@@ -123,7 +124,7 @@ def run(args: argparse.Namespace, stop: threading.Event, wake: threading.Event) 
             due = elapsed_ns // period_ns
             if due - seq > MAX_BURST:
                 seq = due - MAX_BURST
-            newest = None if args.constant else clock.newest_stamp_ns()
+            newest = None if constant else clock.newest_stamp_ns()
             wait_ns = period_ns - elapsed_ns % period_ns  # to the next sample's instant
             while seq <= due:
                 stamp_ns = start_rt_ns + seq * period_ns
@@ -132,7 +133,7 @@ def run(args: argparse.Namespace, stop: threading.Event, wake: threading.Event) 
                     # the frame around this instant is not known yet: hold the sample
                     wait_ns = min(wait_ns, hold_ns - held_ns)
                     break
-                scene_s = clock.scene_s(stamp_ns)
+                scene_s = args.constant_scene_s if constant else clock.scene_s(stamp_ns)
                 force_n = case.wrench_force(0.0 if scene_s is None else max(scene_s, 0.0))
                 msg = Wrench(seq=seq, stamp_ns=stamp_ns, force_n=force_n,
                              torque_nm=(0.0, 0.0, 0.0), status=0, valid=True)
@@ -156,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rate-hz", type=float, default=500.0, help="publication rate, Hz (%(default)s)")
     parser.add_argument("--max-hold-ms", type=float, default=100.0,
                         help="longest a sample waits for the frame of its instant, ms (%(default)s)")
-    parser.add_argument("--constant", action="store_true", help="ignore frames: the unloaded wrench")
+    parser.add_argument("--constant-scene-s", type=float, default=None, metavar="S",
+                        help="ignore frames: the wrench of scene time S throughout (the benchmark)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if not 0 < args.rate_hz <= 10_000 or not 0 <= args.max_hold_ms <= 1000:

@@ -1,0 +1,233 @@
+"""Latency of the pipeline: a frame's stamp to the CurrentCommand it caused, received.
+
+Processes on loopback zenoh (a router in this process): a frame publisher (this file,
+``frames``: the rendered sequence's ten neutral frames, then one loaded image again and
+again, each stamped with the clock just before it is published), the wrench publisher
+of the pipeline tests at 500 Hz or 1 kHz (the constant load of that image), the
+estimator and the controller with default settings. A subscriber in this process notes
+the receive time of each CurrentCommand minus its ``cause_stamp_ns`` (frame-caused
+commands only; the template frames and a warm-up are left out).
+
+In the same run, a bare zenoh publisher process (this file, ``bare``) puts 76,800-byte
+payloads (the frame's bytes, send time in the first 8) at the same rate to a bare
+subscriber here: the floor a frame costs to move at all. Prints p50 and p99 of both
+and their ratio, at 30 and 200 fps. The estimator waits for the wrench sample after
+the frame's stamp, so the wrench period bounds part of the latency (about half a
+period on average): hence 500 Hz and 1 kHz.
+
+Run: ``make bench`` or ``.venv/bin/python -m pytest -s -m bench bench/test_pipeline_latency.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import struct
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from common import keys
+from common.messages import CurrentCommand, Frame, SlipEstimate, decode, encode
+from common.transport import add_common_args, zenoh_config, zenoh_config_from_args
+from tests.conftest import ProcessManager, find_free_port, loopback_config, wait_until
+from tests.services.pipeline import case
+
+FRAME_BYTES = 320 * 240
+LOADED_K = case.NEUTRAL_FRAMES + 30  # one second into the ramp: phi 0.35
+DURATION_S = {30.0: 10.0, 200.0: 4.0}
+WARMUP_FRAMES = case.NEUTRAL_FRAMES + 20
+
+
+# ---------------------------------------------------------------------------- publishers
+
+
+def _paced(rate_hz: float, count: int):
+    """Yield 0..count-1 on absolute deadlines of 1/rate_hz (a late one is not made up)."""
+    period_ns = round(1e9 / rate_hz)
+    next_ns = time.monotonic_ns()
+    for i in range(count):
+        yield i
+        next_ns += period_ns
+        delay_ns = next_ns - time.monotonic_ns()
+        if delay_ns > 0:
+            time.sleep(delay_ns / 1e9)
+        else:
+            next_ns = time.monotonic_ns()
+
+
+def _wait_matched(pub: zenoh.Publisher, timeout_s: float = 10.0) -> None:
+    """Wait until a subscriber is known to match ``pub`` (so no first message is lost)."""
+    deadline = time.monotonic() + timeout_s
+    while not pub.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
+def publish_frames(args: argparse.Namespace) -> None:
+    neutral = [case.render_frame(k) for k in range(case.NEUTRAL_FRAMES)]
+    loaded = case.render_frame(LOADED_K)
+    with zenoh.open(zenoh_config_from_args(args)) as session:
+        pub = session.declare_publisher(keys.full_key(args.rig, keys.FRAME), encoding="application/msgpack")
+        _wait_matched(pub)
+        for i in _paced(args.fps, args.count):
+            image = neutral[i] if i < len(neutral) else loaded
+            pub.put(encode(Frame.from_image(image, time.time_ns(), seq=i)))  # stamped at publication
+        pub.undeclare()
+
+
+def publish_bare(args: argparse.Namespace) -> None:
+    payload = bytearray(np.random.default_rng(0).integers(0, 256, FRAME_BYTES, dtype=np.uint8).tobytes())
+    with zenoh.open(zenoh_config_from_args(args)) as session:
+        pub = session.declare_publisher(keys.full_key(args.rig, "bench/bare"), encoding="application/msgpack")
+        _wait_matched(pub)
+        for i in _paced(args.fps, args.count):
+            struct.pack_into("<qq", payload, 0, time.time_ns(), i)
+            pub.put(bytes(payload))
+        pub.undeclare()
+
+
+def main(argv: list[str]) -> int:
+    parser = add_common_args(argparse.ArgumentParser(description="publishers of the pipeline latency bench"))
+    parser.add_argument("kind", choices=("frames", "bare"))
+    parser.add_argument("--fps", type=float, default=30.0)
+    parser.add_argument("--count", type=int, default=300)
+    args = parser.parse_args(argv)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        (publish_frames if args.kind == "frames" else publish_bare)(args)
+    except KeyboardInterrupt:
+        return 0
+    return 0
+
+
+# ---------------------------------------------------------------------------- the benchmark
+
+
+def _p50_p99_ms(latencies_ns: list[int]) -> tuple[float, float]:
+    arr = np.asarray(latencies_ns, dtype=np.float64) / 1e6
+    return float(np.percentile(arr, 50)), float(np.percentile(arr, 99))
+
+
+def _publisher(manager: ProcessManager, kind: str, rig: str, endpoint: str, fps: float, count: int):
+    return manager.python(__file__, kind, "--rig", rig, "--connect", endpoint, "--fps", str(fps),
+                          "--count", str(count), "--log-level", "WARNING", name=kind)
+
+
+def _bare(manager: ProcessManager, endpoint: str, fps: float) -> list[int]:
+    rig = f"b{uuid.uuid4().hex[:10]}"
+    count = int(DURATION_S[fps] * fps)
+    latencies: list[int] = []
+    lock = threading.Lock()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        recv_ns = time.time_ns()
+        sent_ns, i = struct.unpack_from("<qq", sample.payload.to_bytes())
+        if i >= WARMUP_FRAMES:
+            with lock:
+                latencies.append(recv_ns - sent_ns)
+
+    with zenoh.open(zenoh_config(connect=[endpoint])) as session:
+        sub = session.declare_subscriber(keys.full_key(rig, "bench/bare"), on_sample)
+        proc = _publisher(manager, "bare", rig, endpoint, fps, count)
+        assert proc.wait(DURATION_S[fps] + 30) == 0, proc.output()
+        wait_until(lambda: len(latencies) >= count - WARMUP_FRAMES - 2, 5.0, what="bare samples")
+        sub.undeclare()
+    return latencies
+
+
+def _pipeline(
+    manager: ProcessManager, endpoint: str, fps: float, wrench_hz: float
+) -> tuple[list[int], list[int], int]:
+    """Latencies of the frame-caused commands and of the estimates, and the number of
+    frames sent."""
+    rig = f"b{uuid.uuid4().hex[:10]}"
+    count = int(DURATION_S[fps] * fps)
+    lock = threading.Lock()
+    slip_stamps: dict[int, int] = {}  # stamp -> frame_seq
+    slip_latency: list[int] = []
+    commands: list[tuple[int, int]] = []  # (recv_ns, cause_stamp_ns)
+
+    def on_slip(sample: zenoh.Sample) -> None:
+        recv_ns = time.time_ns()
+        s = decode(sample.payload.to_bytes(), SlipEstimate)
+        with lock:
+            slip_stamps[s.stamp_ns] = s.frame_seq
+            if s.frame_seq >= WARMUP_FRAMES:
+                slip_latency.append(recv_ns - s.stamp_ns)
+
+    def on_cmd(sample: zenoh.Sample) -> None:
+        recv_ns = time.time_ns()
+        c = decode(sample.payload.to_bytes(), CurrentCommand)
+        with lock:
+            commands.append((recv_ns, c.cause_stamp_ns))
+
+    def alive() -> set[str]:
+        got = set()
+        for r in session.liveliness().get(f"{keys.prefix(rig)}/{keys.ALIVE}/*", timeout=1.0):
+            if r.ok is not None:
+                got.add(str(r.ok.key_expr).rsplit("/", 1)[-1])
+        return got
+
+    common = ["--rig", rig, "--connect", endpoint, "--log-level", "WARNING"]
+    with zenoh.open(loopback_config(connect=[endpoint])) as session:
+        subs = [session.declare_subscriber(keys.full_key(rig, keys.SLIP), on_slip),
+                session.declare_subscriber(keys.full_key(rig, keys.CURRENT_CMD), on_cmd)]
+        procs = [manager.python("-m", "services.estimator", *common, name="estimator"),
+                 manager.python("-m", "services.controller", *common, name="controller"),
+                 manager.python("-m", "tests.services.pipeline.wrench_publisher", *common,
+                                "--rate-hz", str(wrench_hz), "--constant-scene-s", str(LOADED_K / case.FPS),
+                                name="wrench")]
+        wait_until(lambda: {"estimator", "controller", "wrench_publisher"} <= alive(), 30.0, 0.1,
+                   what="services alive")
+        frames = _publisher(manager, "frames", rig, endpoint, fps, count)
+        assert frames.wait(DURATION_S[fps] + 30) == 0, frames.output()
+        wait_until(lambda: len(slip_stamps) >= count - 1, 10.0, what="an estimate per frame")
+        time.sleep(0.2)  # the commands of the last estimates
+        for p in procs:
+            assert p.stop(signal.SIGINT) == 0, p.output()
+        for s in subs:
+            s.undeclare()
+    with lock:
+        latencies = [recv - cause for recv, cause in commands
+                     if slip_stamps.get(cause, -1) >= WARMUP_FRAMES]
+    return latencies, slip_latency, count
+
+
+@pytest.mark.bench
+def test_frame_to_command_latency(tmp_path: Path) -> None:
+    manager = ProcessManager(tmp_path)
+    endpoint = f"tcp/127.0.0.1:{find_free_port()}"
+    rows = []
+    try:
+        with zenoh.open(loopback_config(listen=[endpoint], mode="router")):
+            for fps in (30.0, 200.0):
+                bare = _bare(manager, endpoint, fps)
+                for wrench_hz in (500.0, 1000.0):
+                    lat, slip_lat, sent = _pipeline(manager, endpoint, fps, wrench_hz)
+                    rows.append((fps, wrench_hz, bare, lat, slip_lat, sent))
+    finally:
+        for p in manager.started:
+            p.kill()
+    print()
+    print("frame stamp -> CurrentCommand received (estimator + controller processes, loopback zenoh)")
+    print("vs bare zenoh 76,800 B publisher -> subscriber, same rate, same run")
+    print("(estimate: frame stamp -> SlipEstimate received, the estimator's share)")
+    for fps, wrench_hz, bare, lat, slip_lat, sent in rows:
+        assert len(lat) > 0.5 * (sent - WARMUP_FRAMES), (fps, wrench_hz, len(lat), sent)
+        b50, b99 = _p50_p99_ms(bare)
+        p50, p99 = _p50_p99_ms(lat)
+        e50, e99 = _p50_p99_ms(slip_lat)
+        print(f"  {fps:5.0f} fps, wrench {wrench_hz:6.0f} Hz: command n={len(lat)} p50 {p50:.3f} ms"
+              f" p99 {p99:.3f} ms | estimate p50 {e50:.3f} ms p99 {e99:.3f} ms"
+              f" | bare n={len(bare)} p50 {b50:.3f} ms p99 {b99:.3f} ms"
+              f" | command/bare p50 {p50 / b50:.1f}x p99 {p99 / b99:.1f}x")
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
