@@ -130,6 +130,11 @@ class FrictionEstimator:
     def mu_hat(self) -> float | None:
         return None if self._log_mu is None else math.exp(self._log_mu)
 
+    def scale(self, factor: float) -> None:
+        """Multiply mu_hat by ``factor`` (the reflex: gross slip proved mu lower)."""
+        if self._log_mu is not None and factor > 0:
+            self._log_mu += math.log(factor)
+
     def update(self, mu_measured: float, phi: float, phi_std: float | None = None) -> float:
         """Fold one measurement in; returns the new mu_hat. Raises ValueError for mu <= 0.
 

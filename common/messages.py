@@ -141,6 +141,9 @@ class SlipEstimate(Message):
     # slipgrip addition to the contract (optional; None when unknown): the one-sigma
     # error of phi from the measurement noise, see common.estimation.phi_uncertainty
     phi_std: float | None = None
+    # slipgrip addition (optional): how far the dot moved since the previous frame, m.
+    # The dot cannot move while the contact sticks: a jump is gross slip.
+    dot_shift_m: float | None = None
 
     NAN_OK: ClassVar[frozenset[str]] = frozenset(
         {

@@ -52,6 +52,7 @@ class GripController:
         mu_prior: float | None = 0.3,
         load_lead_s: float = 0.0,
         load_rate_filter_s: float = 0.02,
+        reflex_gain: float = 0.5,
     ) -> None:
         if not settings.min_grip_force_n <= initial_grip_force_n <= settings.max_grip_force_n:
             raise ConfigError(
@@ -68,6 +69,10 @@ class GripController:
             raise ConfigError(f"load_lead_s = {load_lead_s!r}: must be in [0, 1] s")
         if not 0 < load_rate_filter_s <= 1.0:
             raise ConfigError(f"load_rate_filter_s = {load_rate_filter_s!r}: must be in (0, 1] s")
+        if not 0 <= reflex_gain <= 5:
+            raise ConfigError(f"reflex_gain = {reflex_gain!r}: must be in [0, 5] (0: no reflex)")
+        self.reflex_gain = reflex_gain
+        self.reflexes = 0
         self.settings = settings
         self.mu_prior = mu_prior
         self.load_lead_s = load_lead_s
@@ -135,6 +140,21 @@ class GripController:
             self.mu_hat = friction_estimate(tangential_force_n, phi, f_n)
             self.grip_force_n = grip_step(self.grip_force_n, phi, dt_s, s)
         return Decision(self.grip_force_n, self.current_a(), True, None, self.mu_hat)
+
+    def on_gross_slip(self, stamp_ns: int) -> Decision:
+        """The reflex: the dot moved, so the object slides. Grip (1 + gain) times harder
+        at once (no rate limit, the force ceiling still holds) and take mu_hat down by
+        the same factor, since the slip proved it too high."""
+        if self.reflex_gain == 0:
+            return self._hold("gross_slip_no_reflex")
+        self.reflexes += 1
+        factor = 1.0 + self.reflex_gain
+        self.grip_force_n = min(self.grip_force_n * factor, self.settings.max_grip_force_n)
+        self.friction.scale(1.0 / factor)
+        if self.mu_hat is not None:
+            self.mu_hat /= factor
+        self._last_step_stamp_ns = stamp_ns
+        return Decision(self.grip_force_n, self.current_a(), True, "gross_slip_reflex", self.mu_hat)
 
     def _feedforward_target_n(self, load_n: float) -> float | None:
         mu = self.friction.mu_hat

@@ -35,6 +35,7 @@ class ControllerSettings:
     startup_period_s: float = 0.05
     mu_prior: float | None = 0.3
     load_lead_ms: float = 0.0
+    reflex_gain: float = 0.5
 
 
 class ControllerService:
@@ -52,6 +53,7 @@ class ControllerService:
             stale_after_ns=int(settings.stale_after_ms * 1e6),
             mu_prior=settings.mu_prior,
             load_lead_s=settings.load_lead_ms * 1e-3,
+            reflex_gain=settings.reflex_gain,
         )
         self.rt: Runtime | None = None
         self.last_wrench: Wrench | None = None
@@ -84,6 +86,11 @@ class ControllerService:
     def on_slip(self, msg: SlipEstimate) -> None:
         assert self.rt is not None
         self.estimates_seen += 1
+        if not msg.valid and msg.reason == "gross_slip":
+            decision = self.core.on_gross_slip(msg.stamp_ns)
+            log.warning("gross slip at frame %s: reflex, grip %.2f N", msg.frame_seq, decision.grip_force_n)
+            self._publish(decision, msg.phi, msg.stamp_ns)
+            return
         decision = self.core.on_estimate(
             msg.phi, msg.valid, msg.stamp_ns, msg.tangential_force_n, self.rt.now_ns(), msg.normal_force_n,
             msg.phi_std,
@@ -138,6 +145,9 @@ def add_controller_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--load-lead-ms", type=float, default=0.0,
                    help="feedforward: grip ahead of a rising load by this much (set it to the "
                         "actuator's lag, about 30 ms on the simulated rig; %(default)s)")
+    g.add_argument("--reflex-gain", type=float, default=0.5,
+                   help="on gross slip (the dot moved) grip (1 + gain) times harder at once; 0: off "
+                        "(%(default)s)")
     g.add_argument("--stale-after-ms", type=float, default=100.0,
                    help="an estimate older than this holds the grip (%(default)s ms, 3 frames at 30 fps)")
     m = parser.add_argument_group("transmission (grip force -> motor current)")
@@ -174,4 +184,5 @@ def controller_settings(args: argparse.Namespace) -> ControllerSettings:
         stale_after_ms=args.stale_after_ms,
         mu_prior=args.mu_prior,
         load_lead_ms=args.load_lead_ms,
+        reflex_gain=args.reflex_gain,
     )

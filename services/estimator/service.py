@@ -5,6 +5,10 @@ Key out: ``estimator/slip`` (SlipEstimate), stamped with the frame's capture tim
 Queryable: ``estimator/template``: re-register the neutral template from the
 next ``template_frames`` frames (reply: JSON).
 
+A frame whose dot moved more than ``gross_slip_px`` since the previous frame
+is gross slip (the dot cannot move while the contact sticks): invalid, reason
+``gross_slip``, ``dot_shift_m`` set; the controller's reflex answers it.
+
 Per frame: measure the contact (common.vision), compare it with the neutral
 template (eccentricity), look up the wrench at the frame's stamp (interpolated
 between its neighbours), and invert for phi (common.estimation). A frame whose
@@ -54,6 +58,9 @@ class EstimatorSettings:
     # per frame at 2 grey levels of noise (docs/vision.md); the force to a few mN
     displacement_noise_px: float = 0.005
     force_noise_n: float = 0.003
+    # the dot is stuck to the plate while the contact sticks; a frame-to-frame jump
+    # larger than this is gross slip (the dot is located to ~0.01 px)
+    gross_slip_px: float = 0.3
 
     def __post_init__(self) -> None:
         if not self.max_skew_ms > 0:
@@ -62,6 +69,8 @@ class EstimatorSettings:
             raise ConfigError(f"max_wait_ms = {self.max_wait_ms!r}: must be >= 0")
         if not 1 <= self.template_frames <= 10_000:
             raise ConfigError(f"template_frames = {self.template_frames!r}: must be in [1, 10000]")
+        if not self.gross_slip_px > 0:
+            raise ConfigError(f"gross_slip_px = {self.gross_slip_px!r}: must be > 0")
         if not (self.displacement_noise_px >= 0 and self.force_noise_n >= 0):
             raise ConfigError(
                 f"displacement_noise_px = {self.displacement_noise_px!r}, force_noise_n = "
@@ -76,6 +85,7 @@ class _Pending:
     deadline_ns: int
     measurement: ContactMeasurement
     ecc: tuple[float, float]
+    dot_shift_px: float | None
 
 
 def load_template_image(path: str) -> np.ndarray:
@@ -102,6 +112,8 @@ class EstimatorService:
         self._template_images: list[np.ndarray] = []
         self._pending: deque[_Pending] = deque()
         self._last_frame: tuple[int, int] | None = None  # (seq, stamp) of the newest frame
+        self._last_dot_px: tuple[float, float] | None = None
+        self.gross_slips = 0
         self._expiry_queued = False
         self.dropped_too_old = 0
         self.dropped_duplicate = 0
@@ -123,7 +135,8 @@ class EstimatorService:
         """Publish what is still waiting, as timed out, so no frame goes unanswered."""
         while self._pending:
             p = self._pending.popleft()
-            self._publish_invalid(p.frame_seq, p.stamp_ns, "wrench_timeout", p.measurement, p.ecc)
+            self._publish_invalid(p.frame_seq, p.stamp_ns, "wrench_timeout", p.measurement, p.ecc,
+                                  p.dot_shift_px)
 
     # ------------------------------------------------------------------ template
     def _make_template(self, images: list[np.ndarray]) -> Template:
@@ -190,9 +203,19 @@ class EstimatorService:
             self._publish_invalid(msg.seq, msg.stamp_ns, err.reason)
             return
         ecc = self.template.eccentricity(measurement)
+        shift = None
+        if self._last_dot_px is not None:
+            shift = math.hypot(measurement.dot_px[0] - self._last_dot_px[0],
+                               measurement.dot_px[1] - self._last_dot_px[1])
+        self._last_dot_px = measurement.dot_px
+        if shift is not None and shift > self.settings.gross_slip_px:
+            self.gross_slips += 1
+            log.info("gross slip: the dot moved %.2f px since the previous frame", shift)
+            self._publish_invalid(msg.seq, msg.stamp_ns, "gross_slip", measurement, ecc, shift)
+            return
         assert self.rt is not None
         deadline = self.rt.now_ns() + int(self.settings.max_wait_ms * 1e6)
-        self._pending.append(_Pending(msg.seq, msg.stamp_ns, deadline, measurement, ecc))
+        self._pending.append(_Pending(msg.seq, msg.stamp_ns, deadline, measurement, ecc, shift))
         self._resolve_pending()
 
     # ------------------------------------------------------------------ output
@@ -217,9 +240,13 @@ class EstimatorService:
                 log.debug("frame %s older than the wrench buffer: dropped", p.frame_seq)
             elif status in (Lookup.WAIT, Lookup.EMPTY):
                 reason = "wrench_timeout" if status is Lookup.WAIT else "no_wrench"
-                self._publish_invalid(p.frame_seq, p.stamp_ns, reason, p.measurement, p.ecc)
+                self._publish_invalid(p.frame_seq, p.stamp_ns, reason, p.measurement, p.ecc, p.dot_shift_px)
             else:
-                self._publish_invalid(p.frame_seq, p.stamp_ns, status.value, p.measurement, p.ecc)
+                self._publish_invalid(p.frame_seq, p.stamp_ns, status.value, p.measurement, p.ecc,
+                                      p.dot_shift_px)
+
+    def _shift_m(self, shift_px: float | None) -> float | None:
+        return None if shift_px is None else shift_px / self.settings.rig.vision.pixels_per_m
 
     def _radius_m(self, m: ContactMeasurement) -> float:
         return m.contact_radius_px / self.settings.rig.vision.pixels_per_m
@@ -249,6 +276,7 @@ class EstimatorService:
                 frame_seq=p.frame_seq,
                 wrench_skew_ns=w.skew_ns,
                 phi_std=r.phi_std if r.valid and math.isfinite(r.phi_std) else None,
+                dot_shift_m=self._shift_m(p.dot_shift_px),
             )
         )
 
@@ -259,6 +287,7 @@ class EstimatorService:
         reason: str,
         m: ContactMeasurement | None = None,
         ecc: tuple[float, float] = (NAN, NAN),
+        dot_shift_px: float | None = None,
     ) -> None:
         self._publish(
             SlipEstimate(
@@ -275,6 +304,7 @@ class EstimatorService:
                 reason=reason,
                 frame_seq=frame_seq,
                 wrench_skew_ns=-1,
+                dot_shift_m=self._shift_m(dot_shift_px),
             )
         )
 
@@ -296,6 +326,8 @@ def add_estimator_args(parser: argparse.ArgumentParser) -> None:
                    help="neutral frames averaged into the template (%(default)s)")
     g.add_argument("--template", default=None, metavar="FILE",
                    help="a neutral image to use as the template instead of the first frames")
+    g.add_argument("--gross-slip-px", type=float, default=d.gross_slip_px,
+                   help="a dot jump between frames above this is gross slip (%(default)s px)")
     g.add_argument("--displacement-noise-px", type=float, default=d.displacement_noise_px,
                    help="one-sigma noise of the measured displacement, for phi_std (%(default)s px)")
     g.add_argument("--force-noise-n", type=float, default=d.force_noise_n,
@@ -311,5 +343,6 @@ def estimator_settings(args: argparse.Namespace, rig: RigSettings) -> EstimatorS
         template_frames=args.template_frames,
         template_file=args.template,
         displacement_noise_px=args.displacement_noise_px,
+        gross_slip_px=args.gross_slip_px,
         force_noise_n=args.force_noise_n,
     )

@@ -57,7 +57,7 @@ def _controller_args(scn: Scenario) -> list[str]:
         "--min-grip-force-n", repr(s.min_grip_force_n), "--max-grip-force-n", repr(s.max_grip_force_n),
         "--max-rate-n-per-s", repr(s.max_rate_n_per_s),
         "--initial-grip-force-n", repr(c.initial_grip_force_n), "--max-current-a", repr(c.max_current_a),
-        "--load-lead-ms", repr(c.load_lead_ms),
+        "--load-lead-ms", repr(c.load_lead_ms), "--reflex-gain", repr(c.reflex_gain),
     ]
     if c.mu_prior is not None:
         args += ["--mu-prior", repr(c.mu_prior)]

@@ -160,6 +160,7 @@ def load_scenario(name_or_file: str, overrides: argparse.Namespace | None = None
         max_current_a=float(ctl_t.get("max_current_a", 1.5)),
         mu_prior=float(ctl_t.get("mu_prior", 0.3)),
         load_lead_ms=float(ctl_t.get("load_lead_ms", 0.0)),
+        reflex_gain=float(o.get("reflex_gain") if o.get("reflex_gain") is not None else ctl_t.get("reflex_gain", 0.5)),
     )
     est_finger = Finger(
         youngs_modulus_pa=float(o.get("estimator_youngs_modulus_pa") or est_t.get("youngs_modulus_pa", nominal.youngs_modulus_pa)),
@@ -197,6 +198,7 @@ def add_override_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--gain", type=float, default=None, help="k_d of the law")
     g.add_argument("--duration", type=float, default=None, help="seconds")
     g.add_argument("--seed", type=int, default=None, help="noise seed")
+    g.add_argument("--reflex-gain", type=float, default=None, help="gross-slip reflex gain (0: off)")
     g.add_argument("--rig-youngs-modulus-pa", type=float, default=None,
                    help="the simulated finger's true E (the estimator keeps its nominal one)")
     g.add_argument("--estimator-youngs-modulus-pa", type=float, default=None,

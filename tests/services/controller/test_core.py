@@ -61,3 +61,13 @@ def test_bad_settings():
         GripController(ControlSettings(), Transmission(), initial_grip_force_n=100)
     with pytest.raises(ConfigError, match="efficiency"):
         Transmission(efficiency=1.5)
+
+
+def test_gross_slip_reflex_grips_harder_at_once_and_lowers_mu_hat():
+    c = GripController(ControlSettings(law="feedforward", gain=0.5), Transmission(), initial_grip_force_n=5.0,
+                       mu_prior=0.5, reflex_gain=0.5)
+    d = c.on_gross_slip(40 * MS)
+    assert d.grip_force_n == pytest.approx(7.5) and d.hold_reason == "gross_slip_reflex"
+    assert c.friction.mu_hat == pytest.approx(0.5 / 1.5)
+    off = GripController(ControlSettings(), Transmission(), initial_grip_force_n=5.0, reflex_gain=0.0)
+    assert off.on_gross_slip(40 * MS).grip_force_n == 5.0

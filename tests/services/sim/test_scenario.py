@@ -14,7 +14,7 @@ def _overrides(**kw):
     import argparse
 
     base = dict(mu=None, load_profile=None, law=None, gain=None, duration=None, seed=None,
-                rig_youngs_modulus_pa=None, estimator_youngs_modulus_pa=None)
+                rig_youngs_modulus_pa=None, estimator_youngs_modulus_pa=None, reflex_gain=None)
     base.update(kw)
     return argparse.Namespace(**base)
 
@@ -70,3 +70,18 @@ def test_same_lockstep_run_twice_is_identical(short_demo, tmp_path):
 def test_cli_bad_scenario_exits_2(capsys):
     assert main(["nope", "--lockstep"]) == 2
     assert "unknown scenario" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("reflex", [0.0, 0.5])
+def test_gross_slip_reflex_stops_the_slide(tmp_path, reflex):
+    from common.messages import SimTruth, decode
+
+    scn = load_scenario("slip", _overrides(reflex_gain=reflex))
+    result = run(scn, tmp_path / "slip.mcap", lockstep=True, progress=False)
+    truths = [decode(m.payload, SimTruth) for m in iter_messages(result.mcap, keys="slipgrip/rig0/sim/truth")]
+    assert result.summary.gross_slip_events >= 1
+    if reflex:
+        assert not truths[-1].gross_slip and truths[-1].object_slip_m < 0.1
+        assert truths[-1].grip_force_n > 2.0 / 0.3
+    else:
+        assert truths[-1].gross_slip and truths[-1].object_slip_m > 1.0

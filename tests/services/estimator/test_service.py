@@ -1,0 +1,68 @@
+"""The estimator service on the in-process runtime: template, reasons, gross slip."""
+
+import json
+
+from common import keys
+from common.inprocess import InProcessBus
+from common.messages import Frame, SlipEstimate, Wrench
+from common.physics import Finger, displacement_m, grip_force_for_radius_n
+from common.render import render_contact
+from services.estimator.service import EstimatorService, EstimatorSettings
+
+T0 = 1_800_000_000_000_000_000
+MS = 1_000_000
+
+
+PPM = 3500.0
+A_PX = 45.0
+GRIP_N = grip_force_for_radius_n(A_PX / PPM, Finger())
+MU, PHI = 0.5, 0.3
+LOAD_N = PHI * MU * GRIP_N
+DELTA_PX = displacement_m(PHI, MU, GRIP_N, Finger()) * PPM
+
+
+def _run(dot_positions, load_n=LOAD_N):
+    """Frames every 40 ms with the dot at the given x (px), wrench every 2 ms; the load
+    and the disc's offset are those of phi = 0.3 after the ten template frames."""
+    out: list[SlipEstimate] = []
+    with InProcessBus(start_ns=T0) as bus:
+        est = EstimatorService(EstimatorSettings())
+        bus.add(est)
+        bus.runtime("probe").subscribe(keys.SLIP, SlipEstimate, out.append)
+        feeder = bus.runtime("feeder")
+        n = len(dot_positions)
+        for i in range(n * 20 + 20):
+            bus.run_until(T0 + i * 2 * MS)
+            loaded = i >= 10 * 20
+            feeder.publish(keys.WRENCH, Wrench(stamp_ns=bus.now_ns, force_n=(0.0, load_n if loaded else 0.0, -GRIP_N),
+                                               torque_nm=(0.0, 0.0, 0.0), status=0, valid=True))
+            if i % 20 == 0 and i // 20 < n:
+                x = dot_positions[i // 20]
+                img = render_contact(radius_px=A_PX, dot_px=(x, 120.0), offset_px=(0.0, DELTA_PX if loaded else 0.0),
+                                     noise_sigma=2.0, rng=i)
+                feeder.publish(keys.FRAME, Frame.from_image(img, bus.now_ns))
+        bus.run_for(0.1)
+        return est, out, bus
+
+
+def test_template_then_estimates_and_a_dot_jump_is_gross_slip():
+    xs = [160.0] * 14 + [162.5] + [162.5] * 3
+    est, out, _ = _run(xs)
+    assert len(out) == len(xs)
+    assert [e.reason for e in out[:9]] == ["registering_template"] * 9
+    assert out[14].reason == "gross_slip" and not out[14].valid
+    assert out[14].dot_shift_m is not None and abs(out[14].dot_shift_m * 3500 - 2.5) < 0.1
+    assert out[15].reason != "gross_slip"  # stuck again where it stopped
+    assert est.gross_slips == 1
+    valid = [e for e in out if e.valid]
+    assert len(valid) >= 6 and all(e.phi_std is not None and 0 < e.phi_std < 0.1 for e in valid)
+    assert all(abs(e.phi - PHI) < 0.05 for e in valid)
+
+
+def test_template_query_re_registers():
+    with InProcessBus(start_ns=T0) as bus:
+        est = EstimatorService(EstimatorSettings(template_frames=2))
+        bus.add(est)
+        reply = json.loads(bus.query("estimator/template"))
+        assert reply == {"status": "registering", "frames": 2}
+        assert est.template is None
