@@ -153,7 +153,8 @@ def format_table(view: RigView, now_ns: int | None = None, via: str = "") -> str
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="slipgrip status",
-        description="The live services of a rig (liveliness tokens) and their latest Status.",
+        description="The live services of a rig (liveliness tokens) and their latest Status. "
+        f"Connects as a zenoh client to {DEFAULT_ROUTER_LISTEN} unless --connect says otherwise.",
     )
     add_common_args(parser)
     parser.set_defaults(mode="client")
