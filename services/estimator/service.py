@@ -196,6 +196,10 @@ class EstimatorService:
             finally:
                 self._template_images = []
             log.info("template registered: radius %.2f px", self.template.measurement.contact_radius_px)
+        if image.shape != self.template.image.shape:
+            # pixels of another image size are not comparable with the template's
+            self._publish_invalid(msg.seq, msg.stamp_ns, "frame_size_changed")
+            return
         vision = self.settings.rig.vision
         try:
             measurement = analyze_contact(image, threshold=self._threshold, method=vision.method)  # type: ignore[arg-type]
