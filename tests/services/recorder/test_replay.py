@@ -170,3 +170,39 @@ def test_prefetch_is_bounded_in_bytes():
     stop.set()
     assert ahead.put("c", 10_000, stop)  # an empty buffer takes any item
     assert ahead.put("d", 1, stop) is False  # full, and stopped: gives up
+
+
+def test_replay_into_a_recorder_reproduces_the_recording(procs, recording, tmp_path):
+    """Two real processes: replay publishes, the recorder writes; same payloads per key."""
+    import json
+
+    import zenoh
+
+    from tests.services.recorder.conftest import zenoh_conf
+
+    port = free_port()
+    again = tmp_path / "again.mcap"
+    recorder = procs(["-m", "services.recorder", "-o", str(again),
+                      "--listen", f"tcp/127.0.0.1:{port}"], name="recorder")
+    replay = procs(["-m", "services.recorder.replay", str(recording), "--rate", "5", "--quiet",
+                    "--connect", f"tcp/127.0.0.1:{port}", "--wait-for", "recorder"],
+                   name="replay")
+    assert replay.wait(60) == 0, replay.output()
+    expected = len(list(mcapio.iter_messages(recording)))
+
+    def recorded() -> int:
+        with zenoh.open(zenoh_conf(connect_port=port)) as session:
+            for reply in session.get("slipgrip/rig0/recorder/stats", timeout=2.0):
+                if reply.ok is not None:
+                    counts = json.loads(reply.ok.payload.to_bytes())["messages"]
+                    return sum(n for k, n in counts.items() if not k.endswith("/status"))
+        return 0
+
+    wait_for(lambda: recorded() == expected, 30, "the recorder to hold every replayed message")
+    recorder.popen.send_signal(signal.SIGINT)
+    assert recorder.wait(30) == 0, recorder.output()
+    for key in (WRENCH, FRAME, SLIP):
+        before = [msg.payload for msg in mcapio.iter_messages(recording, keys=key)]
+        after = [msg.payload for msg in mcapio.iter_messages(again, keys=key)]
+        assert after == before, key
+    assert mcapio.read_metadata(again)["recorder"]["total_gaps"] == "0"
