@@ -48,6 +48,21 @@ services:
       slipgrip.role: can-bus
       slipgrip.can-channel: ws://127.0.0.1:54702/
 
+  recorder:  # early, so that it hears the others from their start
+    image: slipgrip:dev
+    build: .
+    network_mode: host
+    working_dir: /data
+    volumes:
+      - ./recordings:/data
+    command: >-
+      python -m services.recorder --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
+      -o ${SLIPGRIP_RECORDING:-slipgrip.mcap}
+    labels:
+      slipgrip.role: service
+      slipgrip.name: recorder
+    depends_on: [router]
+
   sim:
     image: slipgrip:dev
     build: .
@@ -131,7 +146,7 @@ services:
     labels:
       slipgrip.role: service
       slipgrip.name: motor
-    depends_on: [router, can-motor, sim]
+    depends_on: [router, can-motor, sim, force-sim]  # the tare before the gripper moves
 
   motor-real:
     image: slipgrip:dev
@@ -145,7 +160,7 @@ services:
     labels:
       slipgrip.role: service
       slipgrip.name: motor
-    depends_on: [router]
+    depends_on: [router, force-real]  # the tare before the gripper moves
 
   estimator:
     image: slipgrip:dev
@@ -165,19 +180,4 @@ services:
     labels:
       slipgrip.role: service
       slipgrip.name: controller
-    depends_on: [router]
-
-  recorder:
-    image: slipgrip:dev
-    build: .
-    network_mode: host
-    working_dir: /data
-    volumes:
-      - ./recordings:/data
-    command: >-
-      python -m services.recorder --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
-      -o ${SLIPGRIP_RECORDING:-slipgrip.mcap}
-    labels:
-      slipgrip.role: service
-      slipgrip.name: recorder
     depends_on: [router]

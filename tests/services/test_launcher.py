@@ -280,6 +280,9 @@ def test_a_subset_pulls_in_what_it_depends_on() -> None:
     assert [s.key for s in _plan("sim", "estimator")] == ["router", "estimator"]
     assert [s.key for s in _plan("sim", "force")] == ["router", "can-force", "can-motor", "sim", "force-sim"]
     assert [s.key for s in _plan("real", "camera")] == ["router", "camera-real"]
+    assert [s.key for s in _plan("real", "motor")] == ["router", "force-real", "motor-real"]
+    sim_motor = [s.key for s in _plan("sim", "motor")]
+    assert sim_motor == ["router", "can-force", "can-motor", "sim", "force-sim", "motor-sim"]
 
 
 def test_an_unknown_service_or_a_cycle_is_a_compose_error(tmp_path: Path) -> None:
