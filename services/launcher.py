@@ -866,6 +866,7 @@ def select_services(
         roots = list(enabled)
     order: list[ComposeService] = []
     state: dict[str, str] = {}
+    file_order = [s.key for s in services]
 
     def visit(key: str, chain: tuple[str, ...]) -> None:
         if state.get(key) == "done":
@@ -875,14 +876,23 @@ def select_services(
         if key not in enabled:
             raise ComposeError(f"{chain[-1]} depends on {key}, which is not in profile {profile}")
         state[key] = "visiting"
-        for dep in enabled[key].depends_on:
+        for dep in sorted(enabled[key].depends_on, key=file_order.index):
             visit(dep, (*chain, key))
         state[key] = "done"
         order.append(enabled[key])
 
-    file_order = [s.key for s in services]
     for key in sorted(set(roots), key=file_order.index):
         visit(key, ())
+    # The same set in file order, each service moved after what it depends on
+    # (the earliest-in-file service whose dependencies are placed goes next).
+    placed: list[ComposeService] = []
+    pending = sorted(order, key=lambda s: file_order.index(s.key))
+    while pending:
+        done = {s.key for s in placed}
+        ready = next(s for s in pending if all(d in done for d in s.depends_on))
+        placed.append(ready)
+        pending.remove(ready)
+    order = placed
     names = [s.name for s in order]
     doubles = sorted({n for n in names if names.count(n) > 1})
     if doubles:
