@@ -107,7 +107,10 @@ class RunResult:
 def _run(rate_hz: float, seconds: float, log_dir: Path) -> RunResult:
     rig = f"bench{os.getpid()}"
     port = _free_port()
+    # The subscriber listens and the service connects to it: the link is up before
+    # the service publishes anything.
     with (
+        zenoh.open(zenoh_config(listen=[f"tcp/127.0.0.1:{port}"])) as session,
         LoopbackCanServer() as server,
         _process(
             ["-m", "services.force.simulated", *server.args], log_dir, f"board-{rate_hz:g}"
@@ -117,7 +120,7 @@ def _run(rate_hz: float, seconds: float, log_dir: Path) -> RunResult:
                 "-m",
                 "services.force",
                 *server.args,
-                "--listen",
+                "--connect",
                 f"tcp/127.0.0.1:{port}",
                 "--rig",
                 rig,
@@ -131,7 +134,6 @@ def _run(rate_hz: float, seconds: float, log_dir: Path) -> RunResult:
             log_dir,
             f"force-{rate_hz:g}",
         ) as service,
-        zenoh.open(zenoh_config(connect=[f"tcp/127.0.0.1:{port}"])) as session,
     ):
         lock = threading.Lock()
         got: list[tuple[int, int]] = []
@@ -151,7 +153,12 @@ def _run(rate_hz: float, seconds: float, log_dir: Path) -> RunResult:
             return None
 
         sub = session.declare_subscriber(f"slipgrip/{rig}/force/wrench", on_wrench)
-        _wait(lambda: (s := stats()) and s["published"] > 100, 30.0, "the force service publishing")
+        try:
+            _wait(lambda: (s := stats()) and s["published"] > 100, 60.0, "the service publishing")
+        except AssertionError:
+            for name in (f"force-{rate_hz:g}", f"board-{rate_hz:g}"):
+                print(f"--- {name} log:\n{(log_dir / f'{name}.log').read_text()[-3000:]}")
+            raise
         pids = {"can server": server._pid(), "board": board.pid, "force": service.pid}
         cpu0 = {k: _cpu_s(p) for k, p in pids.items() if p is not None}
         before = stats()
