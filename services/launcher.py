@@ -113,11 +113,24 @@ def _listens_on(pid: int, port: int) -> bool:
     return False
 
 
+def _find_prctl() -> Callable[..., int] | None:
+    try:
+        prctl: Callable[..., int] = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):  # not Linux
+        return None
+    return prctl
+
+
+# Looked up here, in the parent: the child of a threaded process (zenoh's threads)
+# must not load libraries between fork and exec.
+_PRCTL = _find_prctl()
+
+
 def _die_with_parent() -> None:
     """In the child, before exec: SIGTERM when the parent thread dies (Linux only), so a
     launcher killed with SIGKILL leaves no service behind."""
-    with contextlib.suppress(Exception):
-        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    if _PRCTL is not None:
+        _PRCTL(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
 
 
 def log_tail(path: Path | None, n_bytes: int = LOG_TAIL_BYTES) -> str:
@@ -300,7 +313,7 @@ class ProcessGroup:
                 # which stops the services in order.
                 start_new_session=True,
                 # PDEATHSIG follows the parent *thread*: only safe from the main thread.
-                preexec_fn=_die_with_parent if in_main_thread else None,
+                preexec_fn=_die_with_parent if in_main_thread and _PRCTL is not None else None,
             )
         self._entries.append(_Entry(name, proc=proc, log_path=log_path))
         return proc
