@@ -159,11 +159,13 @@ def _gone_or_zombie(pid: int) -> bool:
     return state in ("Z", "X")
 
 
-def test_services_die_with_a_launcher_killed_by_sigkill(processes: ProcessManager, rig_name: str) -> None:
+def test_services_die_with_a_launcher_killed_by_sigkill(
+    processes: ProcessManager, rig_name: str, tmp_path: Path
+) -> None:
     script = (
         "import sys, time\n"
         "from services.launcher import ProcessGroup\n"
-        f"group = ProcessGroup(rig={rig_name!r})\n"
+        f"group = ProcessGroup(rig={rig_name!r}, log_dir={str(tmp_path / 'logs')!r})\n"
         "group.start('controller', 'services.controller', [])\n"
         "group.wait_alive(['controller'], 30)\n"
         "print('pids', group.process('router').pid, group.process('controller').pid, flush=True)\n"
@@ -388,7 +390,10 @@ def test_up_reports_a_service_that_cannot_start(
         "  estimator:\n    command: python -m services.estimator --no-such-flag\n"
         "    depends_on: [router]\n"
     )
-    proc = processes.python("-m", "services.cli", "up", "-f", str(compose), "--rig", rig_name, name="up")
+    proc = processes.python(
+        "-m", "services.cli", "up", "-f", str(compose), "--rig", rig_name,
+        "--log-dir", str(tmp_path / "logs"), name="up",
+    )
     code = proc.wait(timeout_s=60)
     output = proc.output()
     assert code == 1, output
