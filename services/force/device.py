@@ -242,16 +242,18 @@ class NetCanOemSensor:
         self._transact(table.RESET)
         self.info = None
 
-    def connect(self, calibration_index: int = 0, *, timeout_s: float = 0.2) -> SensorInfo:
+    def connect(self, calibration_index: int = 0, *, timeout_s: float | None = None) -> SensorInfo:
         """Read serial and firmware, set the calibration (echo checked), read the
         matrix, the counts per unit (1,000,000 when the firmware is too old) and
-        the unit codes. Uses ``timeout_s`` per request (start-up is not paced).
+        the unit codes. Uses ``timeout_s`` per request (default: the poll timeout,
+        at least 0.2 s; start-up is not paced).
 
         Raises :class:`~common.errors.DeviceTimeoutError` when the board does not
         answer, :class:`~common.errors.DeviceFaultError` on a bad echo and
         :class:`~services.force.protocol.ProtocolError` on a malformed reply.
         """
-        saved, self.timeout_s = self.timeout_s, timeout_s
+        saved = self.timeout_s
+        self.timeout_s = max(saved, 0.2) if timeout_s is None else timeout_s
         try:
             serial = self.read_serial()
             firmware = self.read_firmware()

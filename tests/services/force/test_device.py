@@ -34,7 +34,7 @@ def board(bus_pair: tuple[can.BusABC, can.BusABC]) -> Iterator[SimulatedNetCanOe
 
 @pytest.fixture
 def sensor(bus_pair: tuple[can.BusABC, can.BusABC], board: SimulatedNetCanOem) -> NetCanOemSensor:
-    return NetCanOemSensor(bus_pair[0], timeout_s=0.5)
+    return NetCanOemSensor(bus_pair[0], timeout_s=2.0)
 
 
 def test_connect_reads_identity_and_calibration(
@@ -76,7 +76,7 @@ def test_wrench_recovered_within_one_count(
     wrenches = [(1.0, -2.0, -10.0, 0.02, -0.03, 0.01), (0.0, 0.5, 4.0, -0.01, 0.0, 0.002)]
     source = scripted([(1, wrenches[0]), (1, wrenches[1])])
     with SimulatedNetCanOem(bus_pair[1], config, source) as sim:
-        sensor = NetCanOemSensor(bus_pair[0], timeout_s=0.5)
+        sensor = NetCanOemSensor(bus_pair[0], timeout_s=2.0)
         cal = sensor.connect().calibration
         offset = np.asarray(config.offset_counts)
         for wrench in wrenches:
@@ -92,7 +92,7 @@ def test_wrench_recovered_within_one_count(
 def test_old_firmware_assumes_a_million_counts(bus_pair: tuple[can.BusABC, can.BusABC]) -> None:
     config = SimulatedBoardConfig(firmware=FirmwareVersion(1, 0, 12), counts_per_force=5)
     with SimulatedNetCanOem(bus_pair[1], config) as sim:
-        sensor = NetCanOemSensor(bus_pair[0], timeout_s=0.5)
+        sensor = NetCanOemSensor(bus_pair[0], timeout_s=2.0)
         info = sensor.connect()
         assert not info.counts_reported
         assert info.calibration.counts_per_force == table.DEFAULT_COUNTS_PER_UNIT

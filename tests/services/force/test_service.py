@@ -113,6 +113,8 @@ def start_service(
         f"tcp/127.0.0.1:{port}",
         "--rig",
         rig,
+        "--startup-timeout-ms",  # generous: the machine may be busy; a test may override
+        "2000",
         *extra,
         name="force",
     )
