@@ -19,7 +19,7 @@ import zenoh
 from common import keys
 from common.messages import CurrentCommand, Frame, SlipEstimate, Status, Wrench, decode, encode
 from tests.conftest import ProcessManager, wait_until
-from tests.services.pipeline.test_processes import service_args, wait_alive
+from tests.services.pipeline.test_processes import AliveWatcher, service_args
 
 T_NS = 1_800_000_000_000_000_000
 
@@ -156,12 +156,13 @@ def test_bad_input_is_counted_and_survived(
 
     session = open_session(connect=[zenoh_router])
     statuses = Statuses(session, rig_name)
+    watcher = AliveWatcher(session, rig_name)
     commands: list[CurrentCommand] = []
     session.declare_subscriber(keys.full_key(rig_name, keys.CURRENT_CMD),
                                lambda s: commands.append(decode(s.payload.to_bytes(), CurrentCommand)))
     est = processes.python(*service_args("services.estimator", rig_name, zenoh_router), name="estimator")
     ctl = processes.python(*service_args("services.controller", rig_name, zenoh_router), name="controller")
-    wait_alive(session, rig_name, ["estimator", "controller"], [est, ctl])
+    watcher.wait(["estimator", "controller"], [est, ctl])
     wait_until(lambda: statuses.rejected("estimator") == 0 and statuses.rejected("controller") == 0, 10.0,
                what="a first status of both")
 

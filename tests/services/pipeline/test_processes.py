@@ -94,29 +94,49 @@ class Recorder:
         self._sub.undeclare()
 
 
-def alive(session: zenoh.Session, rig: str) -> set[str]:
-    """Names of the services whose liveliness token is up on ``rig``."""
-    found = set()
-    for reply in session.liveliness().get(f"{keys.prefix(rig)}/{keys.ALIVE}/*", timeout=1.0):
-        if reply.ok is not None:
-            found.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
-    return found
+class AliveWatcher:
+    """The services whose liveliness token is up on a rig, from a liveliness subscriber.
 
+    Declare it before starting the processes. A token reaches this session as a
+    declaration on the same path as, and after, the subscriptions its service made
+    before declaring it (the runtime declares the token once attached), so a service
+    seen alive here can be published to from this session. A liveliness *query* gives
+    no such guarantee: the router answers it from its own table, possibly before it
+    has passed the subscriptions on.
+    """
 
-def wait_alive(session: zenoh.Session, rig: str, names: Iterable[str], procs: Iterable[ServiceProcess],
-               timeout_s: float = 20.0) -> None:
-    """Wait until every name in ``names`` is alive; fail early with the log of a process
-    that exited."""
-    want = set(names)
-    procs = list(procs)
+    def __init__(self, session: zenoh.Session, rig: str) -> None:
+        self.rig = rig
+        self._lock = threading.Lock()
+        self._alive: set[str] = set()
+        self._sub = session.liveliness().declare_subscriber(f"{keys.prefix(rig)}/{keys.ALIVE}/*", self._on,
+                                                            history=True)
 
-    def ready() -> bool:
-        for p in procs:
-            if not p.alive:
-                raise AssertionError(f"{p.args} exited ({p.popen.returncode}):\n{p.output()}")
-        return want <= alive(session, rig)
+    def _on(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(name)
+            else:
+                self._alive.discard(name)
 
-    wait_until(ready, timeout_s, 0.05, what=f"{sorted(want)} alive on {rig}")
+    def alive(self) -> set[str]:
+        with self._lock:
+            return set(self._alive)
+
+    def wait(self, names: Iterable[str], procs: Iterable[ServiceProcess], timeout_s: float = 20.0) -> None:
+        """Wait until every name in ``names`` is alive; fail early with the log of a
+        process that exited."""
+        want = set(names)
+        procs = list(procs)
+
+        def ready() -> bool:
+            for p in procs:
+                if not p.alive:
+                    raise AssertionError(f"{p.args} exited ({p.popen.returncode}):\n{p.output()}")
+            return want <= self.alive()
+
+        wait_until(ready, timeout_s, 0.02, what=f"{sorted(want)} alive on {self.rig}")
 
 
 def service_args(module: str, rig: str, endpoint: str, *flags: str) -> list[str]:
@@ -154,15 +174,16 @@ def pipeline(tmp_path_factory: pytest.TempPathFactory) -> Iterator[PipelineRun]:
     with zenoh.open(loopback_config(listen=[endpoint], mode="router")), \
             zenoh.open(loopback_config(connect=[endpoint])) as session:
         recorder = Recorder(session, rig)
+        watcher = AliveWatcher(session, rig)
         try:
             est = manager.python(*service_args("services.estimator", rig, endpoint,
                                                 "--max-wait-ms", str(MAX_WAIT_MS)), name="estimator")
             ctl = manager.python(*service_args("services.controller", rig, endpoint,
                                                 "--stale-after-ms", str(STALE_AFTER_MS)), name="controller")
-            wait_alive(session, rig, ["estimator", "controller"], [est, ctl])
+            watcher.wait(["estimator", "controller"], [est, ctl])
             pub = manager.python(*service_args("tests.services.pipeline.wrench_publisher", rig, endpoint,
                                                "--rate-hz", str(RATE_HZ)), name="wrench")
-            wait_alive(session, rig, ["wrench_publisher"], [pub])
+            watcher.wait(["wrench_publisher"], [pub])
             wait_until(lambda: recorder.count(keys.WRENCH) > 10, 5.0, what="the first wrenches")
             cam = manager.python(*service_args("services.camera", rig, endpoint, "--source", "file",
                                                "--path", str(tmp / "frames"), "--fps", str(case.FPS)),

@@ -20,7 +20,7 @@ import zenoh
 from common import keys
 from tests.conftest import ProcessManager, wait_until
 from tests.services.pipeline import case
-from tests.services.pipeline.test_processes import service_args, wait_alive
+from tests.services.pipeline.test_processes import AliveWatcher, service_args
 
 STOP_BOUND_S = 2.0
 
@@ -32,6 +32,7 @@ def test_each_service_exits_0_on_the_signal(
 ) -> None:
     case.write_frames(tmp_path / "frames", 12)
     session = open_session(connect=[zenoh_router])
+    watcher = AliveWatcher(session, rig_name)
     slips: list[bytes] = []
     session.declare_subscriber(keys.full_key(rig_name, keys.SLIP), lambda s: slips.append(s.payload.to_bytes()))
     procs = {
@@ -40,11 +41,11 @@ def test_each_service_exits_0_on_the_signal(
         "controller": processes.python(*service_args("services.controller", rig_name, zenoh_router),
                                        name="controller"),
     }
-    wait_alive(session, rig_name, procs, procs.values())
+    watcher.wait(procs, procs.values())
     procs["camera"] = processes.python(
         *service_args("services.camera", rig_name, zenoh_router, "--source", "file", "--loop",
                       "--path", str(tmp_path / "frames"), "--fps", "30"), name="camera")
-    wait_alive(session, rig_name, procs, procs.values())
+    watcher.wait(procs, procs.values())
     wait_until(lambda: len(slips) > 12, 10.0, what="estimates flowing")  # past the template
 
     sent_ns = time.monotonic_ns()
