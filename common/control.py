@@ -9,12 +9,13 @@
   for k_d phi_d < 1 (physics notes).
 
 - ``feedforward``: once phi is estimated, mu_hat = f_l / (phi f_n) is known
-  too (f_n the measured normal force); it is filtered in the log domain,
-  a phi^2-weighted mean with forgetting factor 1 - k_d phi_d (FrictionEstimator), and the grip
-  follows the load at the force rate, f_g = f_l / (mu_hat phi_d), never below
-  the start-up grip. The filter is the normalised law in disguise (the same
-  loop gain k_d phi_d), while a load change is met within one force sample
-  instead of many camera frames.
+  too (f_n the measured normal force). It is filtered in the log domain, each
+  measurement weighed by its inverse variance (phi / phi_std)^2, with a
+  forgetting factor 1 - k_d phi_d (FrictionEstimator); the grip follows the
+  load at the force rate, f_g = f_l / (mu_hat phi_d), and the start-up grip
+  holds the unloaded object and fades out as the load grows. The filter is the
+  normalised law in disguise (the same loop gain k_d phi_d), while a load
+  change is met within one force sample instead of many camera frames.
 
 All are bounded by force limits and a rate limit. Pure: no clocks, no I/O; the
 caller passes the time step.

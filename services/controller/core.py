@@ -34,6 +34,9 @@ class Decision:
     mu_hat: float | None
 
 
+#: feedforward: the start-up grip fades out as the load grows to this, N
+HANDOVER_LOAD_N = 0.5
+
 #: below this phi the friction estimate f_l / (phi f_n) is too ill-conditioned to use
 MIN_PHI_FOR_FRICTION = 0.05
 
@@ -161,7 +164,10 @@ class GripController:
         if mu is None:
             return None
         ff = feedforward_grip_n(load_n, mu, self.settings.phi_target)
-        return max(ff, self.initial_grip_force_n)
+        # the start-up grip holds an unloaded object; as the load grows it hands over
+        # to the feed-forward, which may then grip less than at start-up
+        handover = max(0.0, 1.0 - load_n / HANDOVER_LOAD_N)
+        return max(ff, self.initial_grip_force_n * handover, self.settings.min_grip_force_n)
 
     def on_load(self, tangential_force_n: float, stamp_ns: int) -> Decision | None:
         """The load at the force rate: the feed-forward step (None for the feedback laws,

@@ -43,6 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rig", default=None, help="the rig to read (default: the first one in the file)")
     p.add_argument("--remap", default=keys.SLIP, metavar="KEY",
                    help="key of the output estimates, relative to the rig (%(default)s)")
+    p.add_argument("--first-frame-seq", type=int, default=None, metavar="SEQ",
+                   help="start at this frame (default: the first frame the live estimator answered, "
+                        "if the recording has live estimates, so its template is the same; else 0)")
     p.add_argument("--config", default=None, metavar="rig.toml", help="finger and camera settings")
     add_rig_args(p)
     add_estimator_args(p)
@@ -55,6 +58,9 @@ def run_offline(
     """Estimate over a recording; returns (estimates, recording seconds, wall seconds)."""
     settings = estimator_settings(args, rig_settings(args))
     rig = args.rig
+    first_seq = getattr(args, "first_frame_seq", None)
+    if first_seq is None:
+        first_seq = _first_live_frame_seq(input_path, rig)
     inputs = []
     for m in iter_messages(input_path):
         try:
@@ -65,8 +71,9 @@ def run_offline(
             continue
         if rig is None:
             rig = msg_rig
-        if msg_rig == rig:
-            inputs.append((m.log_time_ns, rest, m.payload))
+        if msg_rig != rig or (rest == keys.FRAME and m.seq < first_seq):
+            continue
+        inputs.append((m.log_time_ns, rest, m.payload))
     if not any(k == keys.FRAME for _, k, _ in inputs):
         raise ConfigError(f"{input_path}: no {keys.FRAME} messages{f' for rig {rig}' if rig else ''}")
     assert rig is not None
@@ -101,6 +108,13 @@ def run_offline(
     if args.csv:
         _write_csv(Path(args.csv), estimates)
     return estimates, duration_s, wall_s
+
+
+def _first_live_frame_seq(path: str, rig: str | None) -> int:
+    """The frame seq of the first live estimate (0 if there is none)."""
+    for payload in live_estimates(path, rig):
+        return decode(payload, SlipEstimate).frame_seq
+    return 0
 
 
 def _write_csv(path: Path, estimates: list[SlipEstimate]) -> None:

@@ -53,6 +53,10 @@ INT16_MAX = 32767
 NMT_OPERATIONAL = 5  # state byte of our heartbeat
 
 
+#: SDO requests resent after a timeout before the drive counts as not answering
+SDO_RETRIES = 3
+
+
 @dataclass(frozen=True)
 class MasterConfig:
     """Settings of the EPOS4 master; SI units.
@@ -162,6 +166,9 @@ class Epos4Master:
         self.node = canopen.RemoteNode(self.config.node_id,
                                        build_object_dictionary(self.config.node_id))
         self.node.sdo.RESPONSE_TIMEOUT = self.config.sdo_timeout_s
+        # a late reply on a busy bus (the loopback server is pure Python) is retried,
+        # not taken for a dead drive: start-up is only SDO
+        self.node.sdo.MAX_RETRIES = SDO_RETRIES
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
         self._controlword = obj.CW_DISABLE_VOLTAGE

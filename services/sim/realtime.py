@@ -9,7 +9,9 @@ Start order, and why:
    touched yet, so the tare is the unloaded sensor, as on a real rig;
 4. once the first wrench is out (the tare is done): motor, camera, estimator
    and controller; the controller's start-up grip closes the gripper;
-5. when every service is alive, ``sim/start`` starts the load profile.
+5. when every service is alive, ``sim/start`` starts the load profile;
+6. at the end an ``estop`` (the operator's stop) is published and the drive must
+   report itself disabled, then the recorder is stopped first.
 At the end every process is stopped with SIGINT (the recorder finishes its file)
 and any exit code other than 0 is an error naming the process and its log.
 """
@@ -28,14 +30,15 @@ import zenoh
 
 from common import keys
 from common.errors import SlipgripError
-from common.messages import SimTruth, decode
-from common.runtime import query
+from common.messages import Estop, MotorState, SimTruth, decode, encode
+from common.runtime import MSGPACK, query
 from services.launcher import ProcessGroup
 from services.sim.scenario_config import Scenario
 
 log = logging.getLogger(__name__)
 
 STARTUP_TIMEOUT_S = 60.0
+END_OF_SCENARIO = "end of scenario"
 
 
 def _rig_args(scn: Scenario) -> list[str]:
@@ -79,11 +82,20 @@ def _camera_args(scn: Scenario) -> list[str]:
 
 
 class _Watch:
-    """The latest truth and the first wrench, from the group's session (callbacks only store)."""
+    """The latest truth, the first wrench and a disabled drive, from the group's session
+    (callbacks only store)."""
 
     def __init__(self) -> None:
         self.truth: SimTruth | None = None
         self.wrench_seen = threading.Event()
+        self.drive_disabled = threading.Event()
+
+    def on_motor_state(self, sample: zenoh.Sample) -> None:
+        try:
+            if not decode(sample.payload.to_bytes(), MotorState).enabled:
+                self.drive_disabled.set()
+        except Exception:
+            return
 
     def on_truth(self, sample: zenoh.Sample) -> None:
         try:
@@ -117,6 +129,7 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
         subs = [
             session.declare_subscriber(keys.full_key(group.rig, keys.SIM_TRUTH), watch.on_truth),
             session.declare_subscriber(keys.full_key(group.rig, keys.WRENCH), watch.on_wrench),
+            session.declare_subscriber(keys.full_key(group.rig, keys.MOTOR_STATE), watch.on_motor_state),
         ]
         try:
             group.wait_alive(["sim", "recorder"], timeout_s=STARTUP_TIMEOUT_S)
@@ -147,6 +160,15 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
                 if group.exited():
                     raise SlipgripError(f"a service stopped during the run: {group.exited()}; logs in {log_dir}")
             bar.done()
+            # the operator's stop: the drive must answer it (quick stop, disabled) while
+            # everything is still recorded
+            watch.drive_disabled.clear()
+            session.put(keys.full_key(group.rig, keys.ESTOP),
+                        encode(Estop(stamp_ns=time.time_ns(), reason=END_OF_SCENARIO)),
+                        encoding=zenoh.Encoding(MSGPACK))
+            if not watch.drive_disabled.wait(5.0):
+                raise SlipgripError(f"the drive did not report disabled within 5 s of the estop; "
+                                    f"see {group.log_path('motor')}")
         finally:
             for sub in subs:
                 sub.undeclare()

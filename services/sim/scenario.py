@@ -23,6 +23,7 @@ from pathlib import Path
 from common import keys
 from common.errors import ConfigError, SlipgripError
 from common.inprocess import InProcessBus
+from common.messages import Estop
 from services.camera.camera import SimCameraConfig
 from services.camera.service import CameraService
 from services.controller.service import ControllerService
@@ -122,6 +123,10 @@ def run_lockstep(
             t += dt
             w = rig.world
             bar.update(t, f"phi {min(w.phi, 9.99):5.3f}  f_g {w.grip_force_n:6.2f} N  f_l {w.load_n:5.2f} N")
+        # the operator's stop, as in the real-time run (the drive goes to 0 A)
+        operator = bus.runtime("operator")
+        operator.publish(keys.ESTOP, Estop(stamp_ns=bus.now_ns, reason="end of scenario"))
+        bus.run_for(2.0 / rig.settings.motor_rate_hz)
     finally:
         bus.close()
     bar.done()

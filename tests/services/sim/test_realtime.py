@@ -1,0 +1,61 @@
+"""The real-time, multi-process scenario: every process, the CAN protocols, the recording.
+
+One short run (about 20 s of wall time) checked for: every key of the contract in
+the MCAP, clean exits, no gross slip, and `slipgrip estimate` over the recording
+reproducing the live estimates bit for bit.
+"""
+
+import argparse
+
+import pytest
+
+from services.estimator.offline import live_estimates
+from services.estimator.offline import main as estimate_main
+from services.recorder.mcapio import check_file, iter_messages
+from services.sim.scenario import run
+from services.sim.scenario_config import load_scenario
+
+CONTRACT_KEYS = ("camera/frame", "force/wrench", "estimator/slip", "controller/grip", "motor/current_cmd",
+                 "motor/state", "sim/truth", "estop")
+SERVICES = ("camera", "force", "motor", "estimator", "controller", "recorder", "sim")
+
+
+@pytest.fixture(scope="module")
+def realtime_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rt") / "demo.mcap"
+    overrides = argparse.Namespace(mu=None, load_profile="0:0,2:0,2.2:1.37", law=None, gain=None, duration=6.0,
+                                   seed=None, rig_youngs_modulus_pa=None, estimator_youngs_modulus_pa=None,
+                                   reflex_gain=None)
+    scn = load_scenario("demo", overrides)
+    return run(scn, out, lockstep=False, progress=False)
+
+
+def test_every_contract_key_is_recorded(realtime_run):
+    check = check_file(realtime_run.mcap)
+    assert check.complete
+    recorded = {k.split("/", 2)[2] for k in check.message_counts}
+    for key in CONTRACT_KEYS:
+        assert key in recorded, key
+    for service in SERVICES:
+        assert f"{service}/status" in recorded, service
+
+
+def test_the_loop_holds_the_load(realtime_run):
+    s = realtime_run.summary
+    assert s.gross_slip_events == 0
+    assert s.valid_estimates > 50
+    (step,) = s.steps
+    assert step.peak_phi < 0.3
+    assert step.final_grip_force_n == pytest.approx(step.ideal_grip_force_n, rel=0.15)
+
+
+def test_offline_estimate_reproduces_the_live_one(realtime_run, tmp_path):
+    out = tmp_path / "est.mcap"
+    assert estimate_main([str(realtime_run.mcap), "-o", str(out)]) == 0
+    live = live_estimates(str(realtime_run.mcap))
+    offline = [m.payload for m in iter_messages(out)]
+    assert len(live) > 100
+    # the recorder stops first, so the live estimate of the last recorded frame may
+    # not be in the file; everything the file holds is reproduced bit for bit
+    assert 0 <= len(offline) - len(live) <= 1
+    assert offline[: len(live)] == live
