@@ -201,11 +201,11 @@ def pipeline(tmp_path_factory: pytest.TempPathFactory) -> Iterator[PipelineRun]:
             yield PipelineRun(recorder.on(keys.FRAME), recorder.on(keys.WRENCH), recorder.on(keys.SLIP),
                               recorder.on(keys.CURRENT_CMD), logs)
         finally:
+            # On success every process was stopped above (and had to exit 0); on a
+            # failure there, what is left is killed here and the failure reported.
             recorder.close()
-            leaked = [p for p in manager.started if p.alive]
             for p in manager.started:
                 p.kill()
-            assert not leaked, f"processes left running: {[p.args for p in leaked]}"
 
 
 def _commands_caught_up(recorder: Recorder) -> bool:
@@ -326,3 +326,36 @@ def test_replay_helper_sees_a_changed_input(pipeline: PipelineRun) -> None:
     assert slips[:20] == real[:20]
     assert slips[20] != real[20]
 
+
+
+def test_a_queued_wrench_is_not_overtaken_by_the_timeout() -> None:
+    """The timeout path that made the processes differ from the replay: a due timer runs
+    before queued messages, so the estimator's tick could time out a frame whose wrench
+    was already waiting. Modelled on the in-process bus: the wrench is delivered at the
+    very instant of the tick that passes the deadline, queued before the tick runs."""
+    ms = 1_000_000
+    with InProcessBus(latency_ns=ms, status_period_s=None) as bus:
+        s = bus.now_ns
+        bus.add(EstimatorService(EstimatorSettings(template_frames=1, max_wait_ms=20.0)))
+        out: list[SlipEstimate] = []
+        probe = bus.runtime("probe")
+        probe.subscribe(keys.SLIP, SlipEstimate, out.append)
+
+        def wrench(stamp_ns: int) -> Wrench:
+            return Wrench(stamp_ns=stamp_ns, force_n=(0.0, 1.0, -8.0), torque_nm=(0.0, 0.0, 0.0), status=0,
+                          valid=True)
+
+        probe.publish(keys.WRENCH, wrench(s))
+        probe.publish(keys.FRAME, Frame.from_image(case.render_frame(0), s + 1))  # the template
+        probe.publish(keys.FRAME, Frame.from_image(case.render_frame(1), s + 2))
+        # the frames are handled at s + 1 ms: deadline s + 21 ms; ticks every 5 ms from s, so
+        # the tick at s + 25 ms is the first past it. The wrench reaching the frames'
+        # stamps is published at s + 24 ms and so delivered at s + 25 ms, queued behind
+        # the tick, which was scheduled at s + 20 ms.
+        bus.run_until(s + 24 * ms)
+        assert out == []  # both frames (the first is also the template) wait for the wrench
+        probe.publish(keys.WRENCH, wrench(s + 3))
+        bus.run_until(s + 40 * ms)
+    assert [e.frame_seq for e in out] == [0, 1], out
+    for e in out:
+        assert e.reason != "wrench_timeout" and e.wrench_skew_ns >= 0, e
