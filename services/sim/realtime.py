@@ -39,6 +39,7 @@ log = logging.getLogger(__name__)
 
 STARTUP_TIMEOUT_S = 60.0
 END_OF_SCENARIO = "end of scenario"
+SIM_WATCHDOG_MS = 2000
 
 
 def _rig_args(scn: Scenario) -> list[str]:
@@ -138,8 +139,11 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
             if not watch.wrench_seen.wait(STARTUP_TIMEOUT_S):
                 raise SlipgripError(f"no wrench from the force service in {STARTUP_TIMEOUT_S:g} s; "
                                     f"see {group.log_path('force')}")
+            # the drive's heartbeat watchdog is a real drive's safety; here every process
+            # shares two cores, where a thread can stall for a few hundred ms under load
             group.start("motor", "services.motor", [
                 *motor_bus.args, "--rate-hz", "100", "--max-current-a", repr(scn.controller.max_current_a),
+                "--watchdog-ms", str(SIM_WATCHDOG_MS),
             ])
             group.start("camera", "services.camera", _camera_args(scn))
             group.start("estimator", "services.estimator", _estimator_args(scn))
