@@ -513,6 +513,24 @@ def _analyze(
     )
 
 
+def load_image(path: str, what: str = "image", grey: bool = False) -> np.ndarray:
+    """Read an image file with OpenCV (as grey with ``grey``).
+
+    Raises ConfigError naming ``what`` and the path: no such file, or not an
+    image OpenCV can read.
+    """
+    from pathlib import Path
+
+    from common.errors import ConfigError
+
+    if not Path(path).is_file():
+        raise ConfigError(f"{what} {path}: no such file")
+    image = cv2.imread(path, cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise ConfigError(f"{what} {path}: not an image OpenCV can read")
+    return image
+
+
 def analyze_contact(
     image: np.ndarray,
     threshold: Literal["auto"] | int = "auto",

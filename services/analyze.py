@@ -10,15 +10,11 @@ import argparse
 import json
 import math
 import sys
-from pathlib import Path
-
-import cv2
-import numpy as np
 
 from common.config import add_rig_args, rig_settings
 from common.errors import ConfigError, ContactImageError
 from common.estimation import estimate_slip
-from common.vision import analyze_contact, eccentricity
+from common.vision import analyze_contact, eccentricity, load_image
 
 
 class _Parser(argparse.ArgumentParser):
@@ -35,15 +31,6 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=None, metavar="rig.toml", help="finger and camera settings")
     add_rig_args(p)
     return p
-
-
-def _read_image(path: str, what: str) -> np.ndarray:
-    if not Path(path).is_file():
-        raise ConfigError(f"{what} {path}: no such file")
-    image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise ConfigError(f"{what} {path}: not an image OpenCV can read")
-    return image
 
 
 def _parse_force(text: str) -> tuple[float, float, float]:
@@ -67,8 +54,8 @@ def analyze(argv: list[str]) -> dict[str, object]:
     force = _parse_force(args.force_n)
     threshold: int | str = "auto" if rig.vision.threshold is None else rig.vision.threshold
     method = rig.vision.method
-    template = analyze_contact(_read_image(args.template, "--template"), threshold, method)  # type: ignore[arg-type]
-    target = analyze_contact(_read_image(args.image, "IMAGE"), threshold, method)  # type: ignore[arg-type]
+    template = analyze_contact(load_image(args.template, "--template"), threshold, method)  # type: ignore[arg-type]
+    target = analyze_contact(load_image(args.image, "IMAGE"), threshold, method)  # type: ignore[arg-type]
     ex, ey = eccentricity(target, template)
     a_m = target.contact_radius_px / rig.vision.pixels_per_m
     result = estimate_slip(ex, ey, a_m, math.hypot(force[0], force[1]), rig.finger, rig.vision.eccentricity)

@@ -25,9 +25,7 @@ import logging
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from pathlib import Path
 
-import cv2
 import numpy as np
 
 from common import keys
@@ -36,7 +34,7 @@ from common.errors import ConfigError, ContactImageError
 from common.estimation import SlipResult, estimate_slip
 from common.messages import Frame, SlipEstimate, Wrench
 from common.runtime import Runtime
-from common.vision import ContactMeasurement, Template, analyze_contact
+from common.vision import ContactMeasurement, Template, analyze_contact, load_image
 from services.estimator.alignment import Aligned, Lookup, WrenchBuffer, WrenchSample
 
 log = logging.getLogger(__name__)
@@ -88,16 +86,6 @@ class _Pending:
     dot_shift_px: float | None
 
 
-def load_template_image(path: str) -> np.ndarray:
-    """Read a template image file as grey. Raises ConfigError when it cannot."""
-    if not Path(path).is_file():
-        raise ConfigError(f"--template {path}: no such file")
-    image = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
-    if image is None:
-        raise ConfigError(f"--template {path}: not an image OpenCV can read")
-    return image
-
-
 class EstimatorService:
     """Frames + wrench -> SlipEstimate, one per frame (see the module docstring)."""
 
@@ -120,7 +108,7 @@ class EstimatorService:
         self.published = 0
         self.rt: Runtime | None = None
         if settings.template_file:
-            image = load_template_image(settings.template_file)
+            image = load_image(settings.template_file, "--template", grey=True)
             self.template = self._make_template([image])
 
     # ------------------------------------------------------------------ wiring
