@@ -102,7 +102,17 @@ class ControllerService:
     def _publish(self, decision: Decision, phi: float, cause_stamp_ns: int) -> None:
         assert self.rt is not None
         s = self.settings.control
-        # A command is "measured" when its cause was: stamp = the cause's stamp.
+        # A command is "measured" when its cause was: stamp = the cause's stamp. The
+        # current goes first: it is what the motor waits for.
+        self.rt.publish(
+            keys.CURRENT_CMD,
+            CurrentCommand(
+                stamp_ns=cause_stamp_ns,
+                current_a=decision.current_a,
+                grip_force_n=decision.grip_force_n,
+                cause_stamp_ns=cause_stamp_ns,
+            ),
+        )
         self.rt.publish(
             keys.GRIP,
             GripCommand(
@@ -112,15 +122,6 @@ class ControllerService:
                 phi=phi,
                 law=s.law,
                 mu_hat=decision.mu_hat,
-            ),
-        )
-        self.rt.publish(
-            keys.CURRENT_CMD,
-            CurrentCommand(
-                stamp_ns=cause_stamp_ns,
-                current_a=decision.current_a,
-                grip_force_n=decision.grip_force_n,
-                cause_stamp_ns=cause_stamp_ns,
             ),
         )
 

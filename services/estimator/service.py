@@ -135,6 +135,7 @@ class EstimatorService:
         """Re-register the template from the next frames; replies JSON."""
         self.template = None
         self._template_images = []
+        self._last_dot_px = None  # a re-tare may follow a move: no jump to compare against
         n = self.settings.template_frames
         log.info("template re-registration requested: averaging the next %s frames", n)
         return json.dumps({"status": "registering", "frames": n}).encode()
