@@ -132,6 +132,11 @@ class Statuses:
         with self._lock:
             self.latest[status.service] = status
 
+    def rate(self, service: str, label: str) -> float:
+        with self._lock:
+            s = self.latest.get(service)
+        return 0.0 if s is None else s.rates_hz.get(label, 0.0)
+
     def rejected(self, service: str) -> int | None:
         with self._lock:
             s = self.latest.get(service)
@@ -166,9 +171,26 @@ def test_bad_input_is_counted_and_survived(
     wait_until(lambda: statuses.rejected("estimator") == 0 and statuses.rejected("controller") == 0, 10.0,
                what="a first status of both")
 
+    # Prove every route before the bad batch: a token seen is not a route from this
+    # session to the service. A probe frame must come back as an estimate, a probe
+    # slip as a command, a probe wrench in both services' rates.
+    estimates: list[SlipEstimate] = []
+    session.declare_subscriber(keys.full_key(rig_name, keys.SLIP),
+                               lambda s: estimates.append(decode(s.payload.to_bytes(), SlipEstimate)))
+    probe_slip = good_slip()
+
+    def routes_up() -> bool:
+        session.put(keys.full_key(rig_name, keys.WRENCH), encode(good_wrench()))
+        session.put(keys.full_key(rig_name, keys.FRAME), encode(good_frame()))
+        session.put(keys.full_key(rig_name, keys.SLIP), encode(probe_slip))
+        return bool(estimates) and any(c.cause_stamp_ns == probe_slip.stamp_ns for c in commands) and all(
+            statuses.rate(name, f"in:{keys.WRENCH}") > 0 for name in ("estimator", "controller"))
+
+    wait_until(routes_up, 20.0, interval_s=0.2, what="probes on every key answered")
+
     for key, payloads in sent.items():
         for p in payloads:
-            session.put(keys.full_key(rig_name, key), p)
+            session.put(keys.full_key(rig_name, key), p, congestion_control=zenoh.CongestionControl.BLOCK)
 
     for name, count in expected.items():
         wait_until(lambda name=name, count=count: statuses.rejected(name) == count, 15.0,
@@ -177,7 +199,7 @@ def test_bad_input_is_counted_and_survived(
 
     # still working: a good frame gets an estimate (registering the template), and the
     # controller answers that estimate with a command caused by the frame
-    frame = Frame.from_image(np.zeros((240, 320), np.uint8), T_NS + 1_000_000_000, seq=0)
+    frame = Frame.from_image(np.zeros((240, 320), np.uint8), T_NS + 1_000_000_000, seq=1)  # after the probes
     session.put(keys.full_key(rig_name, keys.WRENCH), encode(good_wrench()))
     session.put(keys.full_key(rig_name, keys.FRAME), encode(frame))
     wait_until(lambda: any(c.cause_stamp_ns == frame.stamp_ns for c in commands), 10.0,
