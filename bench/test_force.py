@@ -85,6 +85,15 @@ def _process(args: list[str], log_dir: Path, name: str) -> Iterator[subprocess.P
                 proc.wait(10)
 
 
+@contextmanager
+def _started(log_path: Path, text: str, timeout_s: float = 30.0) -> Iterator[None]:
+    """Wait until ``text`` is in the log (the process is up), then go on."""
+    _wait(
+        lambda: log_path.exists() and text in log_path.read_text(errors="replace"), timeout_s, text
+    )
+    yield
+
+
 @dataclass
 class RunResult:
     rate_hz: float
@@ -115,6 +124,7 @@ def _run(rate_hz: float, seconds: float, log_dir: Path) -> RunResult:
         _process(
             ["-m", "services.force.simulated", *server.args], log_dir, f"board-{rate_hz:g}"
         ) as board,
+        _started(log_dir / f"board-{rate_hz:g}.log", "simulated Net CAN OEM board"),
         _process(
             [
                 "-m",
@@ -128,6 +138,8 @@ def _run(rate_hz: float, seconds: float, log_dir: Path) -> RunResult:
                 str(rate_hz),
                 "--tare-samples",
                 "50",
+                "--startup-timeout-ms",
+                "2000",
                 "--log-level",
                 "WARNING",
             ],

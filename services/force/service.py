@@ -6,7 +6,8 @@ CANopen COB-IDs, open the bus, read the board's identity and calibration
 
 The poll thread owns the bus. It polls the strain gauges at ``rate_hz`` on
 absolute ``time.monotonic_ns`` deadlines (a late poll is followed at once by
-the next; beyond ``MAX_LAG_PERIODS`` behind, the missed slots are skipped and
+the next, until it is back on schedule; beyond ``MAX_LAG_S`` behind, the missed
+slots are skipped and
 counted) and hands every result to the service thread with
 ``rt.call_soon``. The service thread tares, converts, publishes and keeps the
 counters, so nothing is shared but the hand-over queue.
@@ -54,8 +55,10 @@ log = logging.getLogger(__name__)
 
 TARE_KEY = "force/tare"
 STATS_KEY = "force/stats"
-#: A poll this many periods behind its deadline skips ahead instead of catching up.
-MAX_LAG_PERIODS = 5
+#: Up to this far behind its deadlines (s), the poll thread catches up by polling
+#: back to back (a short stall of the machine costs no samples); further behind,
+#: it skips the missed slots (counted) instead of a long burst.
+MAX_LAG_S = 0.05
 #: Samples of a tare asked for on ``force/tare`` when start-up took none.
 DEFAULT_TARE_SAMPLES = 100
 
@@ -70,6 +73,9 @@ class ForceSettings:
     rate_hz: float = 500.0
     timeout_ms: float = 10.0
     startup_timeout_ms: float = 200.0
+    #: How long start-up keeps asking a silent board (it may be powering up, or a
+    #: simulated board may start after this service), in s.
+    connect_wait_s: float = 5.0
     tare_samples: int = 100
     fault_after: int = 10
     #: CANopen node ID of the drive sharing the bus (0: no drive on this bus).
@@ -88,6 +94,8 @@ class ForceSettings:
             raise ConfigError(
                 f"--startup-timeout-ms {self.startup_timeout_ms}: must be in [1, 10000]"
             )
+        if not 0.0 <= self.connect_wait_s <= 600.0:
+            raise ConfigError(f"--connect-wait-s {self.connect_wait_s}: must be in [0, 600]")
         if not 0 <= self.tare_samples <= 100_000:
             raise ConfigError(f"--tare-samples {self.tare_samples}: must be in [0, 100000]")
         if not 1 <= self.fault_after <= 100_000:
@@ -124,6 +132,11 @@ _FLAGS: tuple[tuple[str, Callable[[str], Any], str], ...] = (
     ("rate_hz", float, "poll rate (default %(default)s)"),
     ("timeout_ms", float, "reply timeout of one poll (default %(default)s)"),
     ("startup_timeout_ms", float, "reply timeout of each start-up request (default %(default)s)"),
+    (
+        "connect_wait_s",
+        float,
+        "how long start-up retries a silent board before giving up (default %(default)s)",
+    ),
     ("tare_samples", int, "samples averaged for the tare; 0: no tare (default %(default)s)"),
     ("fault_after", int, "consecutive missed polls that make a fault (default %(default)s)"),
     (
@@ -222,6 +235,7 @@ class _Poller(threading.Thread):
 
     def run(self) -> None:
         service, sensor, period = self._service, self._sensor, self._period_ns
+        max_lag_ns = max(round(MAX_LAG_S * 1e9), 2 * period)
         deadline = time.monotonic_ns()
         while not self._stop_event.is_set():
             now = time.monotonic_ns()
@@ -248,7 +262,7 @@ class _Poller(threading.Thread):
                 self._deliver(partial(service._on_sample, sample, late_ns))
             deadline += period
             behind = time.monotonic_ns() - deadline
-            if behind > MAX_LAG_PERIODS * period:
+            if behind > max_lag_ns:
                 slots = behind // period
                 deadline += slots * period
                 self.skipped_slots += slots
@@ -287,7 +301,7 @@ class ForceService:
         if self._bus is None:
             self._bus = open_bus(s.can)
         self.sensor = NetCanOemSensor(self._bus, s.base_id, timeout_s=s.timeout_ms / 1e3)
-        self.info = self.sensor.connect(s.calibration, timeout_s=s.startup_timeout_ms / 1e3)
+        self.info = self._connect(self.sensor)
         if not self.info.counts_reported:
             log.warning(
                 "firmware %s does not report counts per unit: assuming %s",
@@ -305,6 +319,18 @@ class ForceService:
             s.timeout_ms,
             s.tare_samples,
         )
+
+    def _connect(self, sensor: NetCanOemSensor) -> SensorInfo:
+        """connect(), retried while the board is silent, for ``connect_wait_s``."""
+        s = self.settings
+        deadline = time.monotonic() + s.connect_wait_s
+        while True:
+            try:
+                return sensor.connect(s.calibration, timeout_s=s.startup_timeout_ms / 1e3)
+            except DeviceTimeoutError as err:
+                if time.monotonic() >= deadline:
+                    raise
+                log.info("F/T sensor silent, retrying until %.1f s: %s", s.connect_wait_s, err)
 
     def close(self) -> None:
         """Stop the poll thread and release the bus (the sensor is passive)."""

@@ -251,7 +251,16 @@ def test_id_collision_with_the_drive_is_a_clear_error(processes: ProcessManager)
 def test_no_sensor_on_the_bus_fails_start_up(
     can_server: LoopbackCanServer, processes: ProcessManager, listen_port: int, rig_name: str
 ) -> None:
-    proc = start_service(processes, can_server, listen_port, rig_name, "--startup-timeout-ms", "50")
+    proc = start_service(
+        processes,
+        can_server,
+        listen_port,
+        rig_name,
+        "--startup-timeout-ms",
+        "50",
+        "--connect-wait-s",
+        "0.5",
+    )
     assert proc.wait(30.0) == 1
     assert "read serial number: 0 of 1 replies within 50.0 ms" in proc.output()
 
@@ -271,5 +280,29 @@ def test_losing_the_bus_is_a_fault_not_a_crash(
     stats = listener.query("force/stats")
     assert stats["in_fault"] and stats["bus_errors"] >= 1 and stats["faults"] == 1
     assert service.alive and board.alive
+    assert service.stop() == 0
+    assert board.stop() == 0
+
+
+def test_service_waits_for_a_board_that_starts_later(
+    can_server: LoopbackCanServer,
+    processes: ProcessManager,
+    listen_port: int,
+    rig_name: str,
+    listener: Listener,
+) -> None:
+    service = start_service(
+        processes,
+        can_server,
+        listen_port,
+        rig_name,
+        "--tare-samples",
+        "10",
+        "--connect-wait-s",
+        "60",
+    )
+    service.wait_for_output("F/T sensor silent, retrying", 30.0)
+    board = start_board(processes, can_server)
+    wait_until(listener.snapshot, 30.0, 0.05, "a wrench once the board is up")
     assert service.stop() == 0
     assert board.stop() == 0
