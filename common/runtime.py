@@ -380,7 +380,8 @@ class ZenohRuntime(_BaseRuntime):
         if queue_size < 1:
             raise ValueError(f"queue_size = {queue_size}: must be >= 1")
         self._config = config
-        self._queue: deque[tuple[Callable[..., None], tuple[Any, ...]]] = deque()
+        # (monotonic ns when it arrived, fn, args): work runs in arrival order with the timers
+        self._queue: deque[tuple[int, Callable[..., None], tuple[Any, ...]]] = deque()
         self._queue_size = queue_size
         self._cond = threading.Condition(self._lock)
         self._timers: list[tuple[int, int, Timer]] = []
@@ -449,7 +450,7 @@ class ZenohRuntime(_BaseRuntime):
                 overflow = True
             else:
                 overflow = False
-            self._queue.append((fn, args))
+            self._queue.append((time.monotonic_ns(), fn, args))
             self._cond.notify()
         if overflow:
             self._last_error = f"service thread behind: dropped {self._dropped} work items so far"
@@ -476,7 +477,13 @@ class ZenohRuntime(_BaseRuntime):
             work: tuple[Callable[..., None], tuple[Any, ...]] | None = None
             with self._cond:
                 now = time.monotonic_ns()
-                if self._timers and self._timers[0][0] <= now:
+                # A message that arrived before the next timer was due runs first: a
+                # deadline timer must not overtake the very message it waits for.
+                timer_due = bool(self._timers) and self._timers[0][0] <= now
+                if self._queue and (not timer_due or self._queue[0][0] <= self._timers[0][0]):
+                    _, fn, args = self._queue.popleft()
+                    work = (fn, args)
+                elif timer_due:
                     due, _, timer = heapq.heappop(self._timers)
                     if timer.cancelled:
                         continue
@@ -486,8 +493,6 @@ class ZenohRuntime(_BaseRuntime):
                             nxt = now + timer.period_ns
                         heapq.heappush(self._timers, (nxt, next(self._order), timer))
                     work = (self._run_timer, (timer,))
-                elif self._queue:
-                    work = self._queue.popleft()
                 else:
                     wait_ns = self._timers[0][0] - now if self._timers else 200_000_000
                     self._cond.wait(min(wait_ns, 200_000_000) / 1e9)

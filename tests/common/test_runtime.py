@@ -86,6 +86,24 @@ def test_full_queue_drops_the_oldest_and_counts() -> None:
     assert order == [2, 3, 4]
 
 
+def test_work_that_arrived_before_a_timer_was_due_runs_first() -> None:
+    """A deadline timer must not overtake the message it waits for (the estimator's
+    timeout once did): queued work and timers run in the order they became ready."""
+    order: list[str] = []
+    with ZenohRuntime("solo", "rigsolo", loopback_config(), status_period_s=None) as rt:
+        rt.call_soon(lambda: order.append("message"))  # arrives first...
+        rt.call_later(0.0, lambda: order.append("timer"))  # ...the timer is due just after
+        time.sleep(0.01)  # both ready before the loop looks: the arrival order must decide
+        late = time.monotonic_ns()
+        rt.call_later(0.0, lambda: order.append("timer-2"))
+        while time.monotonic_ns() <= late:
+            pass
+        rt.call_soon(lambda: order.append("message-2"))  # arrived after timer-2 was due
+        rt.call_soon(rt.request_stop)
+        assert rt.run() == 0
+    assert order == ["message", "timer", "timer-2", "message-2"]
+
+
 def test_run_returns_the_exit_code_given_to_request_stop() -> None:
     with ZenohRuntime("solo", "rigsolo", loopback_config(), status_period_s=None) as rt:
         rt.call_soon(lambda: rt.request_stop(7))
