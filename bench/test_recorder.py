@@ -292,11 +292,12 @@ def test_replay_timing(tmp_path):
         token = session.liveliness().declare_token("slipgrip/rig0/alive/bench")
         proc = subprocess.Popen(
             [sys.executable, "-m", "services.recorder.replay", str(path), "--quiet",
-             "--connect", f"tcp/127.0.0.1:{port}", "--wait-for", "bench", "--log-level", "WARNING"],
-            cwd=REPO,
+             "--connect", f"tcp/127.0.0.1:{port}", "--wait-for", "bench", "--log-level", "INFO"],
+            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         )
         try:
-            assert proc.wait(timeout=seconds + 60) == 0
+            replay_out, _ = proc.communicate(timeout=seconds + 60)
+            assert proc.returncode == 0, replay_out
         finally:
             if proc.poll() is None:
                 proc.kill()
@@ -311,7 +312,11 @@ def test_replay_timing(tmp_path):
     print(f"replay at rate 1, {len(original)} messages over {seconds:.0f} s "
           f"(wrench 1 kHz + frames 200 fps)")
     print(f"  interval error: p50 {np.percentile(err_ms, 50):.3f} ms, "
-          f"p99 {np.percentile(err_ms, 99):.3f} ms, max {err_ms.max():.3f} ms")
+          f"p99 {np.percentile(err_ms, 99):.3f} ms, max {err_ms.max():.3f} ms; "
+          f"{(err_ms > 1.0).mean() * 100:.2f} % over 1 ms")
+    for line in replay_out.splitlines():
+        if "published late by" in line:
+            print("  sender side:", line.split("replay: ", 1)[-1])
 
 
 if __name__ == "__main__":

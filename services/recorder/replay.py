@@ -44,6 +44,8 @@ SERVICE = "replay"
 COMMAND_SUFFIXES = ("/motor/current_cmd",)
 LINGER_S = 0.3  # after the last message, before the session closes
 PREFETCH_BYTES = 64 * 1024 * 1024  # payload bytes the reader may hold ahead
+LATE_BIN_NS = 100_000  # lateness histogram: 0.1 ms bins...
+LATE_BINS = 100  # ...up to 10 ms
 _END = object()
 
 
@@ -135,6 +137,25 @@ class ReplayProgress:
     position_s: float = 0.0  # recording time of the last message, from the start of the pass
     finished: bool = False
     error: str | None = None
+    # how late each publish was against its due time: counts per 0.1 ms bin, the
+    # last bin holding everything from 10 ms on
+    late_hist: list[int] = field(default_factory=lambda: [0] * (LATE_BINS + 1))
+
+    def add_late(self, late_ns: int) -> None:
+        self.late_ns_max = max(self.late_ns_max, late_ns)
+        self.late_hist[min(max(late_ns, 0) // LATE_BIN_NS, LATE_BINS)] += 1
+
+    def late_percentile_ms(self, q: float) -> float:
+        """Upper edge (ms) of the bin holding the q-th percentile of lateness."""
+        total = sum(self.late_hist)
+        if total == 0:
+            return 0.0
+        rank, seen = q / 100 * total, 0
+        for i, n in enumerate(self.late_hist):
+            seen += n
+            if seen >= rank:
+                return (i + 1) * LATE_BIN_NS / 1e6
+        return (LATE_BINS + 1) * LATE_BIN_NS / 1e6
 
 
 class _Prefetch:
@@ -266,7 +287,7 @@ class Replayer:
             if self._stop.is_set():
                 return False
             late_ns = time.monotonic_ns() - target_ns
-            self.progress.late_ns_max = max(self.progress.late_ns_max, late_ns)
+            self.progress.add_late(late_ns)
             self._publish(remap_key(msg.key, remaps), msg.payload)
             self.progress.published += 1
             self.progress.position_s = due_ns * self.settings.rate * 1e-9
@@ -306,6 +327,13 @@ class Replayer:
         finally:
             self.progress.finished = True
             self._show_progress(end="\n")
+            p = self.progress
+            log.info(
+                "replay: %s messages in %s passes; published late by p50 <= %.1f ms, "
+                "p99 <= %.1f ms, max %.2f ms",
+                p.published, p.passes, p.late_percentile_ms(50), p.late_percentile_ms(99),
+                p.late_ns_max / 1e6,
+            )
             for t in self._threads:
                 t.join(timeout=1.0)
             self._on_done()
