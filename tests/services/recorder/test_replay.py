@@ -206,3 +206,15 @@ def test_replay_into_a_recorder_reproduces_the_recording(procs, recording, tmp_p
         after = [msg.payload for msg in mcapio.iter_messages(again, keys=key)]
         assert after == before, key
     assert mcapio.read_metadata(again)["recorder"]["total_gaps"] == "0"
+
+
+def test_lateness_histogram_percentiles():
+    from services.recorder.replay import ReplayProgress
+
+    progress = ReplayProgress()
+    for late_ns in [50_000] * 98 + [2_500_000, 50_000_000]:
+        progress.add_late(late_ns)
+    assert progress.late_percentile_ms(50) == pytest.approx(0.1)
+    assert progress.late_percentile_ms(99) == pytest.approx(2.6)
+    assert progress.late_percentile_ms(100) == pytest.approx(10.1)  # the open last bin
+    assert progress.late_ns_max == 50_000_000
