@@ -1,16 +1,17 @@
 """The force service: the F/T sensor on CAN -> ``Wrench`` on ``force/wrench``.
 
-Start-up (``attach``): check that the sensor's 16 CAN IDs miss the drive's
-CANopen COB-IDs, open the bus, read the board's identity and calibration
-(:meth:`NetCanOemSensor.connect`), then start the poll thread.
+Settings (:class:`ForceSettings`) are validated once, before anything opens,
+including the check that the sensor's 16 CAN IDs miss the drive's CANopen
+COB-IDs. Start-up (``attach``): open the bus, read the board's identity and
+calibration (:meth:`NetCanOemSensor.connect`, retried while the board is
+silent), then start the poll thread.
 
 The poll thread owns the bus. It polls the strain gauges at ``rate_hz`` on
 absolute ``time.monotonic_ns`` deadlines (a late poll is followed at once by
-the next, until it is back on schedule; beyond ``MAX_LAG_S`` behind, the missed
-slots are skipped and
-counted) and hands every result to the service thread with
-``rt.call_soon``. The service thread tares, converts, publishes and keeps the
-counters, so nothing is shared but the hand-over queue.
+the next until it is back on schedule; beyond ``MAX_LAG_S`` behind, the missed
+slots are skipped and counted) and hands every result to the service thread
+with ``rt.call_soon``. The service thread tares, converts, publishes and keeps
+the counters, so nothing is shared but the hand-over queue.
 
 Tare: the mean gauges of the first ``tare_samples`` good samples; nothing is
 published before it. The queryable ``force/tare`` starts a new one (the old
