@@ -332,6 +332,9 @@ class LoopbackCanServer:
             stdout=log_file,
             stderr=subprocess.STDOUT,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            # its own session: a Ctrl-C or a signal to the caller's process group must
+            # not take the bus away before the services on it have stopped; stop() ends it
+            start_new_session=True,
         )
         deadline = time.monotonic() + self._start_timeout_s
         while time.monotonic() < deadline:

@@ -324,17 +324,7 @@ class ProcessGroup:
         ``server.args`` are the flags a CAN program takes to join it. Raises
         DeviceError if it does not start."""
         self._check_new(name)
-        # LoopbackCanServer's process shares our process group: a Ctrl-C at the
-        # terminal would kill the bus before the services on it are stopped. A child
-        # inherits an ignored SIGINT, so ignore it while the server is spawned (it is
-        # stopped with SIGTERM). A SIGTERM sent to the whole group still reaches it.
-        in_main_thread = threading.current_thread() is threading.main_thread()
-        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main_thread else None
-        try:
-            server = LoopbackCanServer().start()
-        finally:
-            if previous is not None:
-                signal.signal(signal.SIGINT, previous)
+        server = LoopbackCanServer().start()  # in a session of its own: Ctrl-C spares it
         self._entries.append(_Entry(name, can=server))
         log.info("loopback CAN bus %s on %s", name, server.channel)
         return server
