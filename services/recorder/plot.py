@@ -61,11 +61,14 @@ def _rig_of(key: str) -> str:
     return parts[1] if len(parts) == 3 else ""
 
 
-def collect(path: str | Path, *, rig: str | None = None, time_base: str = "log") -> FigureData:
+def collect(
+    path: str | Path, *, rig: str | None = None, time_base: str = "log", t0_ns: int | None = None
+) -> FigureData:
     """Read the curves of the figure from a recording.
 
     ``time_base`` is "log" (receive time) or "stamp" (the messages' stamp_ns,
-    the measurement time). Raises RecordingError if the file is unreadable,
+    the measurement time); ``t0_ns`` is time zero (default: the first message,
+    a scenario passes its start). Raises RecordingError if the file is unreadable,
     ValueError for a bad ``time_base``.
     """
     if time_base not in ("log", "stamp"):
@@ -77,7 +80,6 @@ def collect(path: str | Path, *, rig: str | None = None, time_base: str = "log")
 
     data = FigureData()
     truth_grip = Series()
-    t0_ns: int | None = None
     for msg in iter_messages(recording_path(str(path)), keys=relevant):
         t_ns = msg.log_time_ns if time_base == "log" else msg.publish_time_ns
         if t0_ns is None:

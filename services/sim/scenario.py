@@ -142,7 +142,9 @@ def finish(scn: Scenario, mcap: Path, start_ns: int, wall_s: float) -> RunResult
         phi_target=scn.phi_target, load=scn.load, start_ns=start_ns, duration_s=scn.duration_s,
     )
     png = mcap.with_suffix(".png")
-    draw(collect(mcap, time_base="stamp"), png, title=scn.description)
+    c = scn.controller.control
+    title = f"{scn.name}: {c.law} law, mu {scn.model.mu:g}, phi_d {c.phi_target:g}, load {scn.load.text()} (t:N)"
+    draw(collect(mcap, time_base="stamp", t0_ns=start_ns), png, title=title)
     summary_json = mcap.with_suffix(".summary.json")
     doc = summary.as_dict() | {"wall_s": wall_s, "mcap": str(mcap), "png": str(png)}
     summary_json.write_text(json.dumps(doc, indent=2, allow_nan=True) + "\n")
