@@ -112,14 +112,21 @@ def phi_uncertainty(
     """One-sigma error of phi from the noise of delta and f_l, propagated through the inversion.
 
     sigma_alpha / alpha = hypot(sigma_delta / delta, sigma_f / f_l), and
-    sigma_phi = sigma_alpha / (d alpha / d phi). Near phi = 0 the slope is 1/9,
+    sigma_phi = sigma_alpha / (d alpha / d phi), the slope taken at phi - 2 sigma_phi
+    (conservative: the curve flattens towards phi = 0). Near phi = 0 the slope is 1/9,
     so small loads (small delta, small f_l) give estimates worth little: this is
     what lets a consumer weigh them (physics notes, "Conditioning").
     """
     if not (displacement_m > 0 and tangential_force_n > 0):
         return math.inf
-    rel = math.hypot(displacement_noise_m / displacement_m, force_noise_n / tangential_force_n)
-    return alpha * rel / alpha_slope(max(phi, 0.0))
+    sigma_alpha = alpha * math.hypot(displacement_noise_m / displacement_m, force_noise_n / tangential_force_n)
+    # The slope at the estimate itself would flatter a bad estimate: a noisy alpha
+    # read high lands where the curve is steep. Take it at the low end of the
+    # estimate's plausible range, phi - 2 sigma, a few fixed-point steps.
+    sigma = sigma_alpha / alpha_slope(max(phi, 0.0))
+    for _ in range(4):
+        sigma = sigma_alpha / alpha_slope(max(phi - 2.0 * sigma, 0.0))
+    return sigma
 
 
 @dataclass(frozen=True)

@@ -135,6 +135,13 @@ class GripController:
             mu_measured = friction_estimate(tangential_force_n, phi, f_n)
             if mu_measured is not None and phi >= MIN_PHI_FOR_FRICTION:
                 self.mu_hat = self.friction.update(mu_measured, phi, phi_std)
+            elif self.friction.mu_hat is not None:
+                # Too far below the target to invert (over-gripped, or no load): no
+                # measurement of mu, but the error still says which way to go. The
+                # normalised law's step on mu_hat lets an over-grip relax at any phi.
+                beta = self.friction.beta
+                self.friction.scale(1.0 + beta * (s.phi_target - max(phi, 0.0)) / s.phi_target)
+                self.mu_hat = self.friction.mu_hat
             load = self.load_n if self.load_n is not None else tangential_force_n
             target = self._feedforward_target_n(load)
             if target is not None:

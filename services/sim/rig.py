@@ -91,6 +91,7 @@ class RigService:
         self._current_a = self._target_current_a
         self._estopped = False
         self._wrench = self.world.wrench()
+        self._world_ns: int | None = None
 
     # ------------------------------------------------------------------ wiring
     def attach(self, rt: Runtime) -> None:
@@ -154,6 +155,7 @@ class RigService:
         load = self.settings.load.at(self.scenario_time_s) if self._t0_ns is not None else 0.0
         self.world.step(dt_s, self._motor_current_a(dt_s), load)
         self._wrench = self.world.wrench()
+        self._world_ns = now  # the instant the world's state now describes
         if self.settings.devices == "can":
             t = self.settings.model.transmission
             angle = self.world.position_m / t.pinion_radius_m * t.gear_ratio
@@ -166,7 +168,8 @@ class RigService:
         self.rt.publish(
             keys.SIM_TRUTH,
             SimTruth(
-                stamp_ns=self.rt.now_ns(),
+                # the truth is of the last physics step, not of the moment it is sent
+                stamp_ns=self._world_ns if self._world_ns is not None else self.rt.now_ns(),
                 phi=w.phi,
                 mu=self.settings.model.mu,
                 grip_force_n=w.grip_force_n,

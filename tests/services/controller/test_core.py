@@ -71,3 +71,21 @@ def test_gross_slip_reflex_grips_harder_at_once_and_lowers_mu_hat():
     assert c.friction.mu_hat == pytest.approx(0.5 / 1.5)
     off = GripController(ControlSettings(), Transmission(), initial_grip_force_n=5.0, reflex_gain=0.0)
     assert off.on_gross_slip(40 * MS).grip_force_n == 5.0
+
+
+def test_an_over_grip_relaxes_even_where_phi_cannot_be_inverted():
+    """Estimates below the conditioning floor give no mu, but still say 'too much grip':
+    mu_hat rises by the normalised step and the feed-forward lets go."""
+    c = GripController(ControlSettings(law="feedforward", gain=0.5), Transmission(), initial_grip_force_n=5.0,
+                       mu_prior=0.14, load_lead_s=0.0)
+    for i in range(500):  # a second of load at the force rate: the grip rises to f_l / (mu phi_d)
+        c.on_load(1.37, i * 2 * MS)
+    start = c.grip_force_n
+    assert start == pytest.approx(1.37 / (0.14 * 0.2), rel=1e-6)
+    t0 = 500 * 2 * MS
+    for i in range(1, 30):
+        c.on_estimate(-0.03, True, t0 + i * 40 * MS, 1.37, t0 + i * 40 * MS + MS, normal_force_n=start,
+                      phi_std=0.02)
+        c.on_load(1.37, t0 + i * 40 * MS + MS)
+    assert c.friction.mu_hat > 0.14 * 2.5
+    assert c.grip_force_n < 0.5 * start
