@@ -34,7 +34,9 @@ class Decision:
     mu_hat: float | None
 
 
-#: feedforward: the start-up grip fades out as the load grows to this, N
+#: feedforward: the start-up grip fades out as the load grows from the first to the
+#: second, N; below the first (a sensor's noise at zero load) it holds exactly
+HANDOVER_START_N = 0.05
 HANDOVER_LOAD_N = 0.5
 
 #: below this phi the friction estimate f_l / (phi f_n) is too ill-conditioned to use
@@ -173,7 +175,7 @@ class GripController:
         ff = feedforward_grip_n(load_n, mu, self.settings.phi_target)
         # the start-up grip holds an unloaded object; as the load grows it hands over
         # to the feed-forward, which may then grip less than at start-up
-        handover = max(0.0, 1.0 - load_n / HANDOVER_LOAD_N)
+        handover = min(max((HANDOVER_LOAD_N - load_n) / (HANDOVER_LOAD_N - HANDOVER_START_N), 0.0), 1.0)
         return max(ff, self.initial_grip_force_n * handover, self.settings.min_grip_force_n)
 
     def on_load(self, tangential_force_n: float, stamp_ns: int) -> Decision | None:

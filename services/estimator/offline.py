@@ -2,7 +2,9 @@
 
 The recorded frames and wrench are fed, in the order and at the times they
 were received (MCAP log time), to the same EstimatorService on the in-process
-runtime, as fast as it goes. With the settings the live estimator had, it
+runtime, as fast as it goes. Where the recording has live estimates, the run
+starts at the first frame the live estimator answered and re-registers the
+template where the live one did (a new run of ``registering_template``). With the settings the live estimator had, it
 reproduces the live estimates bit for bit; with others, it shows what a
 changed estimator would have said about a real experiment. The output holds
 the new estimates on ``estimator/slip`` (``--remap`` to put them elsewhere) and
@@ -25,7 +27,7 @@ from common.errors import ConfigError, MessageError, SlipgripError
 from common.inprocess import InProcessBus
 from common.messages import SlipEstimate, decode, encode
 from services.estimator.service import EstimatorService, add_estimator_args, estimator_settings
-from services.recorder.mcapio import RecordingError, RecordingWriter, iter_messages
+from services.recorder.mcapio import RecordingError, RecordingWriter, iter_messages, read_header
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +63,7 @@ def run_offline(
     first_seq = getattr(args, "first_frame_seq", None)
     if first_seq is None:
         first_seq = _first_live_frame_seq(input_path, rig)
+    retare_at = _live_retares(input_path, rig)
     inputs = []
     for m in iter_messages(input_path):
         try:
@@ -88,6 +91,8 @@ def run_offline(
         step = max(len(inputs) // 20, 1)
         for i, (log_time_ns, rest, payload) in enumerate(inputs):
             bus.run_until(max(log_time_ns, bus.now_ns))
+            if rest == keys.FRAME and read_header(payload)[0] in retare_at:
+                bus.query("estimator/template", rig=rig)  # where the live one was re-tared
             feeder.publish_raw(keys.full_key(rig, rest), payload)
             if progress and i % step == 0:
                 sys.stderr.write(f"\r[estimate] {100 * i / len(inputs):5.1f} %  {len(estimates)} estimates")
@@ -108,6 +113,18 @@ def run_offline(
     if args.csv:
         _write_csv(Path(args.csv), estimates)
     return estimates, duration_s, wall_s
+
+
+def _live_retares(path: str, rig: str | None) -> set[int]:
+    """The frames at which the live estimator started a new template (a re-tare through
+    its queryable): a run of ``registering_template`` after other estimates."""
+    out, previous = set(), None
+    for payload in live_estimates(path, rig):
+        est = decode(payload, SlipEstimate)
+        if est.reason == "registering_template" and previous not in (None, "registering_template"):
+            out.add(est.frame_seq)
+        previous = est.reason
+    return out
 
 
 def _first_live_frame_seq(path: str, rig: str | None) -> int:

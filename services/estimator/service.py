@@ -59,6 +59,9 @@ class EstimatorSettings:
     # the dot is stuck to the plate while the contact sticks; a frame-to-frame jump
     # larger than this is gross slip (the dot is located to ~0.01 px)
     gross_slip_px: float = 0.3
+    # how long before its stamp a wrench was measured (bus transfer, the sensor's own
+    # filter): subtracted from every wrench stamp before the alignment
+    wrench_latency_ms: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.max_skew_ms > 0:
@@ -67,6 +70,8 @@ class EstimatorSettings:
             raise ConfigError(f"max_wait_ms = {self.max_wait_ms!r}: must be >= 0")
         if not 1 <= self.template_frames <= 10_000:
             raise ConfigError(f"template_frames = {self.template_frames!r}: must be in [1, 10000]")
+        if not 0 <= self.wrench_latency_ms <= 100:
+            raise ConfigError(f"wrench_latency_ms = {self.wrench_latency_ms!r}: must be in [0, 100] ms")
         if not self.gross_slip_px > 0:
             raise ConfigError(f"gross_slip_px = {self.gross_slip_px!r}: must be > 0")
         if not (self.displacement_noise_px >= 0 and self.force_noise_n >= 0):
@@ -96,6 +101,7 @@ class EstimatorService:
         vision = settings.rig.vision
         self._threshold: int | str = "auto" if vision.threshold is None else vision.threshold
         self.buffer = WrenchBuffer(settings.wrench_buffer, int(settings.max_skew_ms * 1e6))
+        self._wrench_latency_ns = int(settings.wrench_latency_ms * 1e6)
         self.template: Template | None = None
         self._template_images: list[np.ndarray] = []
         self._pending: deque[_Pending] = deque()
@@ -143,7 +149,7 @@ class EstimatorService:
     # ------------------------------------------------------------------ inputs
     def on_wrench(self, msg: Wrench) -> None:
         self.buffer.add(
-            WrenchSample(msg.stamp_ns, msg.seq, tuple(msg.force_n), tuple(msg.torque_nm), msg.valid)  # type: ignore[arg-type]
+            WrenchSample(msg.stamp_ns - self._wrench_latency_ns, msg.seq, tuple(msg.force_n), tuple(msg.torque_nm), msg.valid)  # type: ignore[arg-type]
         )
         self._resolve_pending()
 
@@ -319,6 +325,9 @@ def add_estimator_args(parser: argparse.ArgumentParser) -> None:
                    help="neutral frames averaged into the template (%(default)s)")
     g.add_argument("--template", default=None, metavar="FILE",
                    help="a neutral image to use as the template instead of the first frames")
+    g.add_argument("--wrench-latency-ms", type=float, default=d.wrench_latency_ms,
+                   help="how long before its stamp a wrench was measured (transfer, sensor filter); "
+                        "subtracted before the alignment (%(default)s ms)")
     g.add_argument("--gross-slip-px", type=float, default=d.gross_slip_px,
                    help="a dot jump between frames above this is gross slip (%(default)s px)")
     g.add_argument("--displacement-noise-px", type=float, default=d.displacement_noise_px,
@@ -337,5 +346,6 @@ def estimator_settings(args: argparse.Namespace, rig: RigSettings) -> EstimatorS
         template_file=args.template,
         displacement_noise_px=args.displacement_noise_px,
         gross_slip_px=args.gross_slip_px,
+        wrench_latency_ms=args.wrench_latency_ms,
         force_noise_n=args.force_noise_n,
     )

@@ -9,7 +9,9 @@ Start order, and why:
    touched yet, so the tare is the unloaded sensor, as on a real rig;
 4. once the first wrench is out (the tare is done): motor, camera, estimator
    and controller; the controller's start-up grip closes the gripper;
-5. when every service is alive, ``sim/start`` starts the load profile;
+5. when every service is alive and the start-up grip has settled, the estimator's
+   neutral template is registered again (its first frames saw the gripper close),
+   and ``sim/start`` starts the load profile;
 6. at the end an ``estop`` (the operator's stop) is published and the drive must
    report itself disabled, then the recorder is stopped first.
 At the end every process is stopped with SIGINT (the recorder finishes its file)
@@ -24,13 +26,15 @@ import signal
 import subprocess
 import threading
 import time
+from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
 
 from common import keys
 from common.errors import SlipgripError
-from common.messages import Estop, MotorState, SimTruth, decode, encode
+from common.messages import Estop, MotorState, SimTruth, SlipEstimate, decode, encode
 from common.runtime import MSGPACK, query
 from services.launcher import ProcessGroup
 from services.sim.scenario_config import Scenario
@@ -40,6 +44,10 @@ log = logging.getLogger(__name__)
 STARTUP_TIMEOUT_S = 60.0
 END_OF_SCENARIO = "end of scenario"
 SIM_WATCHDOG_MS = 2000
+#: the simulated board samples the world when asked; the force service stamps the
+#: reply on receipt, after the pure-Python loopback bus relayed it: 1.3 ms later,
+#: measured by fitting force/wrench to sim/truth on the demo's load ramps
+LOOPBACK_WRENCH_LATENCY_MS = 1.3
 
 
 def _rig_args(scn: Scenario) -> list[str]:
@@ -71,6 +79,7 @@ def _controller_args(scn: Scenario) -> list[str]:
 def _estimator_args(scn: Scenario) -> list[str]:
     f, v = scn.estimator_rig.finger, scn.estimator_rig.vision
     return [
+        "--wrench-latency-ms", repr(LOOPBACK_WRENCH_LATENCY_MS),
         "--youngs-modulus-pa", repr(f.youngs_modulus_pa), "--poisson-ratio", repr(f.poisson_ratio),
         "--finger-radius-m", repr(f.radius_m), "--pixels-per-m", repr(v.pixels_per_m),
     ]
@@ -90,6 +99,23 @@ class _Watch:
         self.truth: SimTruth | None = None
         self.wrench_seen = threading.Event()
         self.drive_disabled = threading.Event()
+        self.grips: deque[tuple[float, float]] = deque(maxlen=2000)  # (monotonic s, grip N)
+        self.last_reason: str | None = None
+        self.estimates = 0
+
+    def on_slip(self, sample: zenoh.Sample) -> None:
+        try:
+            est = decode(sample.payload.to_bytes(), SlipEstimate)
+        except Exception:
+            return
+        self.last_reason = est.reason
+        self.estimates += 1
+
+    def grip_settled(self, target_n: float, window_s: float = 0.3, tolerance: float = 0.01) -> bool:
+        """The grip has stayed within ``tolerance`` of ``target_n`` for ``window_s``."""
+        now = time.monotonic()
+        recent = [g for t, g in list(self.grips) if now - t <= window_s]
+        return len(recent) > 10 and all(abs(g - target_n) <= tolerance * target_n for g in recent)
 
     def on_motor_state(self, sample: zenoh.Sample) -> None:
         try:
@@ -103,9 +129,19 @@ class _Watch:
             self.truth = decode(sample.payload.to_bytes(), SimTruth)
         except Exception:  # a bad truth is not ours to judge here
             return
+        self.grips.append((time.monotonic(), self.truth.grip_force_n))
 
     def on_wrench(self, sample: zenoh.Sample) -> None:
         self.wrench_seen.set()
+
+
+def _wait(condition: Callable[[], bool], timeout_s: float, what: str, group: ProcessGroup, log_of: str) -> None:
+    """Wait for ``condition`` (polled); raises SlipgripError naming ``what`` and a log."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            raise SlipgripError(f"timed out after {timeout_s:g} s waiting for {what}; see {group.log_path(log_of)}")
+        time.sleep(0.02)
 
 
 def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tuple[int, float]:
@@ -131,6 +167,7 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
             session.declare_subscriber(keys.full_key(group.rig, keys.SIM_TRUTH), watch.on_truth),
             session.declare_subscriber(keys.full_key(group.rig, keys.WRENCH), watch.on_wrench),
             session.declare_subscriber(keys.full_key(group.rig, keys.MOTOR_STATE), watch.on_motor_state),
+            session.declare_subscriber(keys.full_key(group.rig, keys.SLIP), watch.on_slip),
         ]
         try:
             group.wait_alive(["sim", "recorder"], timeout_s=STARTUP_TIMEOUT_S)
@@ -149,6 +186,15 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
             group.start("estimator", "services.estimator", _estimator_args(scn))
             group.start("controller", "services.controller", _controller_args(scn))
             group.wait_alive(["motor", "camera", "estimator", "controller"], timeout_s=STARTUP_TIMEOUT_S)
+            # The estimator's first frames are taken while the gripper closes: once the
+            # start-up grip has settled, register the neutral template again, as one
+            # would on a real rig, and start the load only when it is in.
+            _wait(lambda: watch.grip_settled(scn.controller.initial_grip_force_n), STARTUP_TIMEOUT_S,
+                  "the start-up grip to settle", group, "sim")
+            query(session, keys.full_key(group.rig, "estimator/template"), timeout_s=5.0)
+            seen = watch.estimates
+            _wait(lambda: watch.estimates > seen and watch.last_reason != "registering_template",
+                  STARTUP_TIMEOUT_S, "the neutral template", group, "estimator")
             reply = json.loads(query(session, keys.full_key(group.rig, "sim/start"), timeout_s=5.0))
             start_ns = int(reply["start_ns"])
             bar = Progress(f"[{scn.name} real time]", scn.duration_s, progress)

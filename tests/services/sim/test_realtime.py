@@ -12,6 +12,7 @@ import pytest
 from services.estimator.offline import live_estimates
 from services.estimator.offline import main as estimate_main
 from services.recorder.mcapio import check_file, iter_messages
+from services.sim.realtime import LOOPBACK_WRENCH_LATENCY_MS
 from services.sim.scenario import run
 from services.sim.scenario_config import load_scenario
 
@@ -51,7 +52,9 @@ def test_the_loop_holds_the_load(realtime_run):
 
 def test_offline_estimate_reproduces_the_live_one(realtime_run, tmp_path):
     out = tmp_path / "est.mcap"
-    assert estimate_main([str(realtime_run.mcap), "-o", str(out)]) == 0
+    # the live estimator's settings (the runner compensates the loopback bus's latency)
+    assert estimate_main([str(realtime_run.mcap), "-o", str(out), "--wrench-latency-ms",
+                          repr(LOOPBACK_WRENCH_LATENCY_MS)]) == 0
     live = live_estimates(str(realtime_run.mcap))
     offline = [m.payload for m in iter_messages(out)]
     assert len(live) > 100
