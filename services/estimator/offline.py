@@ -4,7 +4,7 @@ The recorded frames and wrench are fed, in the order and at the times they
 were received (MCAP log time), to the same EstimatorService on the in-process
 runtime, as fast as it goes. Where the recording has live estimates, the run
 starts at the first frame the live estimator answered and re-registers the
-template where the live one did (a new run of ``registering_template``). With the settings the live estimator had, it
+template where the live one did (a run of ``re_registering_template``). With the settings the live estimator had, it
 reproduces the live estimates bit for bit; with others, it shows what a
 changed estimator would have said about a real experiment. The output holds
 the new estimates on ``estimator/slip`` (``--remap`` to put them elsewhere) and
@@ -116,12 +116,12 @@ def run_offline(
 
 
 def _live_retares(path: str, rig: str | None) -> set[int]:
-    """The frames at which the live estimator started a new template (a re-tare through
-    its queryable): a run of ``registering_template`` after other estimates."""
+    """The frames at which the live estimator started a new template on request (its
+    queryable): the first of each run of ``re_registering_template``."""
     out, previous = set(), None
     for payload in live_estimates(path, rig):
         est = decode(payload, SlipEstimate)
-        if est.reason == "registering_template" and previous not in (None, "registering_template"):
+        if est.reason == "re_registering_template" and previous != "re_registering_template":
             out.add(est.frame_seq)
         previous = est.reason
     return out

@@ -104,6 +104,7 @@ class EstimatorService:
         self._wrench_latency_ns = int(settings.wrench_latency_ms * 1e6)
         self.template: Template | None = None
         self._template_images: list[np.ndarray] = []
+        self._registering_reason = "registering_template"
         self._pending: deque[_Pending] = deque()
         self._last_frame: tuple[int, int] | None = None  # (seq, stamp) of the newest frame
         self._last_dot_px: tuple[float, float] | None = None
@@ -142,6 +143,7 @@ class EstimatorService:
         self.template = None
         self._template_images = []
         self._last_dot_px = None  # a re-tare may follow a move: no jump to compare against
+        self._registering_reason = "re_registering_template"  # visible in the estimates
         n = self.settings.template_frames
         log.info("template re-registration requested: averaging the next %s frames", n)
         return json.dumps({"status": "registering", "frames": n}).encode()
@@ -180,7 +182,7 @@ class EstimatorService:
         if self.template is None:
             self._template_images.append(image.copy())
             if len(self._template_images) < self.settings.template_frames:
-                self._publish_invalid(msg.seq, msg.stamp_ns, "registering_template")
+                self._publish_invalid(msg.seq, msg.stamp_ns, self._registering_reason)
                 return
             try:
                 self.template = self._make_template(self._template_images)

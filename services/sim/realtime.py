@@ -193,7 +193,8 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
                   "the start-up grip to settle", group, "sim")
             query(session, keys.full_key(group.rig, "estimator/template"), timeout_s=5.0)
             seen = watch.estimates
-            _wait(lambda: watch.estimates > seen and watch.last_reason != "registering_template",
+            _wait(lambda: watch.estimates > seen and watch.last_reason not in ("registering_template",
+                                                                            "re_registering_template"),
                   STARTUP_TIMEOUT_S, "the neutral template", group, "estimator")
             reply = json.loads(query(session, keys.full_key(group.rig, "sim/start"), timeout_s=5.0))
             start_ns = int(reply["start_ns"])

@@ -66,3 +66,9 @@ def test_template_query_re_registers():
         reply = json.loads(bus.query("estimator/template"))
         assert reply == {"status": "registering", "frames": 2}
         assert est.template is None
+        out: list[SlipEstimate] = []
+        bus.runtime("probe").subscribe(keys.SLIP, SlipEstimate, out.append)
+        img = render_contact(radius_px=A_PX, noise_sigma=2.0, rng=1)
+        bus.runtime("feeder").publish(keys.FRAME, Frame.from_image(img, bus.now_ns + 1))
+        bus.run_for(0.01)
+        assert [e.reason for e in out] == ["re_registering_template"]  # a recording shows the re-tare

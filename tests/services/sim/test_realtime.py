@@ -6,9 +6,11 @@ reproducing the live estimates bit for bit.
 """
 
 import argparse
+from dataclasses import asdict
 
 import pytest
 
+from common.messages import SlipEstimate, decode
 from services.estimator.offline import live_estimates
 from services.estimator.offline import main as estimate_main
 from services.recorder.mcapio import check_file, iter_messages
@@ -61,4 +63,8 @@ def test_offline_estimate_reproduces_the_live_one(realtime_run, tmp_path):
     # the recorder stops first, so the live estimate of the last recorded frame may
     # not be in the file; everything the file holds is reproduced bit for bit
     assert 0 <= len(offline) - len(live) <= 1
-    assert offline[: len(live)] == live
+    for i, (a, b) in enumerate(zip(live, offline, strict=False)):
+        if a != b:
+            la, lb = asdict(decode(a, SlipEstimate)), asdict(decode(b, SlipEstimate))
+            diff = {k: (la[k], lb[k]) for k in la if repr(la[k]) != repr(lb[k])}
+            raise AssertionError(f"estimate {i} (frame {la['frame_seq']}) differs, live vs offline: {diff}")
