@@ -97,7 +97,9 @@ def test_ramp_and_sine_without_gross_slip():
     print("|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for name in ("ramp", "sine"):
-            _, res = _run(name, tmp)
-            phis = [decode(m.payload, SimTruth).phi for m in iter_messages(res.mcap, keys="slipgrip/rig0/sim/truth")]
+            scn, res = _run(name, tmp)
+            truths = [decode(m.payload, SimTruth) for m in iter_messages(res.mcap, keys="slipgrip/rig0/sim/truth")]
+            end_ns = truths[0].stamp_ns + int(scn.duration_s * 1e9)  # the closing estop is not the scenario
+            phis = [t.phi for t in truths if t.stamp_ns <= end_ns]
             print(f"| {name} | {res.summary.gross_slip_events} | {max(phis):.3f} | {_fmt(res.summary.rms_phi_error, '.4f', 'n/a')} |")
             assert res.summary.gross_slip_events == 0

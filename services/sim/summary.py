@@ -92,18 +92,18 @@ def _moving_mean(values: list[float], n: int = ESTIMATE_SMOOTHING_FRAMES) -> lis
 def _settling(t: list[float], phi: list[float], start: float, end: float, target: float) -> float | None:
     """Time from ``start`` after which phi stays within the band until ``end``."""
     last_out = None
-    inside_any = False
+    last_seen = None
     for ti, p in zip(t, phi, strict=True):
         if ti < start or ti > end:
             continue
-        inside_any = True
+        last_seen = ti
         if not (abs(p - target) < SETTLE_BAND):
             last_out = ti
-    if not inside_any:
+    if last_seen is None:
         return None
     if last_out is None:
         return 0.0
-    if last_out >= end - 1e-9:
+    if last_out >= last_seen:  # still outside the band at the window's last sample
         return None
     return last_out - start
 

@@ -58,3 +58,12 @@ def test_model_validation():
         RigModel(mu=0.0)
     with pytest.raises(ConfigError, match="mu_kinetic"):
         RigModel(mu=0.3, mu_kinetic=0.5)
+
+
+def test_settling_never_when_still_out_of_band_at_the_end():
+    from services.sim.summary import _settling
+
+    t = [0.0, 1.0, 2.0, 3.0]
+    assert _settling(t, [0.4, 0.3, 0.21, 0.2], 0.0, 3.0, 0.2) == 1.0
+    assert _settling(t, [0.4, 0.3, 0.25, 0.24], 0.0, 3.0, 0.2) is None
+    assert _settling(t, [0.2, 0.2, 0.2, 0.2], 0.0, 3.0, 0.2) == 0.0
