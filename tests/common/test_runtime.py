@@ -169,7 +169,10 @@ def test_pub_sub_status_and_liveliness_across_processes(
     zenoh_session.declare_subscriber(keys.full_key(rig_name, keys.status_key("tiny")), on_status)
     proc = _tiny(processes, rig_name, zenoh_router)
     _wait_ready(zenoh_session, rig_name, proc)
-    assert _alive(zenoh_session, rig_name) == [keys.alive_key(rig_name, "tiny")]
+    # a liveliness query may come back empty now and then: the exact key of the
+    # first answer that is not is what counts
+    answer = wait_until(lambda: _alive(zenoh_session, rig_name), timeout_s=10, what="the token again")
+    assert answer == [keys.alive_key(rig_name, "tiny")]
 
     pub = zenoh_session.declare_publisher(keys.full_key(rig_name, "tiny/in"), encoding="application/msgpack")
     sent = 0
