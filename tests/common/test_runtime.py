@@ -223,7 +223,8 @@ def test_pub_sub_status_and_liveliness_across_processes(
     assert 1 <= proc.output().count("rejected a message on tiny/in") < len(bad)
 
     assert proc.stop(signal.SIGINT) == 0
-    wait_until(lambda: not _alive(zenoh_session, rig_name), what="the token to go")
+    # gone means gone three queries in a row, not one empty answer
+    wait_until(lambda: not any(_alive(zenoh_session, rig_name) for _ in range(3)), what="the token to go")
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
