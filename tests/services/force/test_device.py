@@ -23,6 +23,7 @@ from services.force.simulated import (
     constant,
     scripted,
 )
+from tests.conftest import wait_until
 
 
 @pytest.fixture
@@ -204,9 +205,7 @@ def test_reset_forgets_the_calibration(sensor: NetCanOemSensor, board: Simulated
     sensor.connect()
     sensor.reset()
     assert not sensor.is_connected
-    deadline = time.monotonic() + 2.0
-    while board.resets == 0 and time.monotonic() < deadline:
-        time.sleep(0.005)
+    wait_until(lambda: board.resets > 0, 2.0, what="the board to see the reset")
     assert board.resets == 1
 
 

@@ -1,44 +1,18 @@
-"""Fixtures of the recorder tests: free loopback ports, zenoh sessions connected to a
-service process; processes come from the shared ``processes`` fixture (tests/conftest.py)."""
+"""Fixtures of the recorder tests: zenoh sessions connected to a service process, on top
+of the shared fixtures and helpers of tests/conftest.py."""
 
 from __future__ import annotations
 
-import contextlib
-import json
-import socket
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import pytest
 import zenoh
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from tests.conftest import wait_until
 
 
-def zenoh_conf(listen_port: int | None = None, connect_port: int | None = None) -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    if listen_port is not None:
-        conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{listen_port}"]))
-    else:
-        conf.insert_json5("listen/endpoints", "[]")
-    if connect_port is not None:
-        conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{connect_port}"]))
-    return conf
-
-
-def wait_for(cond: Callable[[], object], timeout_s: float, what: str) -> None:
-    """Poll ``cond`` until true; fail the test with ``what`` after ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.01)
+def endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
 
 
 @pytest.fixture
@@ -53,21 +27,17 @@ def procs(processes):
 
 
 @pytest.fixture
-def session_to() -> Iterator[Callable[[int], zenoh.Session]]:
-    """``session_to(port)``: a zenoh session connected to tcp/127.0.0.1:port, closed at the end."""
-    sessions: list[zenoh.Session] = []
+def session_to(open_session: Callable[..., zenoh.Session]) -> Callable[..., zenoh.Session]:
+    """``session_to(port, listen_port=None)``: a session connected to tcp/127.0.0.1:port,
+    from the shared ``open_session`` fixture (closed at the end)."""
 
-    def open_session(port: int, listen_port: int | None = None) -> zenoh.Session:
-        s = zenoh.open(zenoh_conf(listen_port=listen_port, connect_port=port))
-        sessions.append(s)
-        return s
+    def connect(port: int, listen_port: int | None = None) -> zenoh.Session:
+        listen = (endpoint(listen_port),) if listen_port is not None else ()
+        return open_session(connect=(endpoint(port),), listen=listen)
 
-    yield open_session
-    for s in sessions:
-        with contextlib.suppress(Exception):
-            s.close()
+    return connect
 
 
 def wait_matching(publisher: zenoh.Publisher, timeout_s: float = 20.0) -> None:
     """Wait until some subscriber matches ``publisher`` (the process under test is up)."""
-    wait_for(lambda: publisher.matching_status.matching, timeout_s, "a matching subscriber")
+    wait_until(lambda: publisher.matching_status.matching, timeout_s, what="a matching subscriber")

@@ -19,8 +19,9 @@ from mcap.reader import NonSeekingReader
 from common import messages as m
 from services.recorder import mcapio
 from services.recorder.recorder import Recorder, RecorderConfig, SeqTracker, WriterThread
+from tests.conftest import find_free_port, wait_until
 from tests.services.recorder import helpers as h
-from tests.services.recorder.conftest import free_port, wait_for, wait_matching
+from tests.services.recorder.conftest import wait_matching
 
 WRENCH = "slipgrip/rig0/force/wrench"
 FRAME = "slipgrip/rig0/camera/frame"
@@ -38,7 +39,7 @@ def _received(session, key: str) -> int:
 
 
 def _start_recorder(procs, path, *extra: str):
-    port = free_port()
+    port = find_free_port()
     proc = procs(["-m", "services.recorder", "-o", str(path),
                   "--listen", f"tcp/127.0.0.1:{port}", *extra], name="recorder")
     return proc, port
@@ -65,8 +66,7 @@ def test_signal_finishes_the_file_with_gaps_in_metadata(procs, session_to, tmp_p
             payload = m.encode(h.frame(i // 5, stamp))
             frame_pub.put(payload)
             sent[(FRAME, i // 5)] = (payload, stamp)
-    wait_for(lambda: _received(session, WRENCH) == 57 and _received(session, FRAME) == 12,
-             15, "the recorder to take every message")
+    wait_until(lambda: _received(session, WRENCH) == 57 and _received(session, FRAME) == 12, 15, what="the recorder to take every message")
     stats = _stats(session)
     assert stats["seq_gaps"][WRENCH] == 3 and stats["seq_gaps"][FRAME] == 0
     assert stats["seq_gaps_total"] == 3
@@ -101,7 +101,7 @@ def test_sigkill_keeps_every_chunk_older_than_the_age_bound(procs, session_to, t
     t0 = time.time_ns()
     for i in range(200):
         pub.put(m.encode(h.wrench(i, t0 + i)))
-    wait_for(lambda: _received(session, WRENCH) == 200, 15, "the recorder to take 200 wrenches")
+    wait_until(lambda: _received(session, WRENCH) == 200, 15, what="the recorder to take 200 wrenches")
 
     # small messages only: the chunk (4 MiB) never fills, so only its age gets it written
     def on_disk() -> int:
@@ -110,7 +110,7 @@ def test_sigkill_keeps_every_chunk_older_than_the_age_bound(procs, session_to, t
         except mcapio.RecordingError:
             return 0
 
-    wait_for(lambda: on_disk() == 200, 15, "the aged chunk to reach the file")
+    wait_until(lambda: on_disk() == 200, 15, what="the aged chunk to reach the file")
     for i in range(200, 260):  # in the open chunk when the kill comes
         pub.put(m.encode(h.wrench(i, t0 + i)))
     proc.popen.send_signal(signal.SIGKILL)
@@ -182,7 +182,7 @@ def test_disk_full_mid_recording_is_reported_not_swallowed():
     thread.start()
     for i in range(200):
         thread.put(WRENCH, m.encode(h.wrench(i, i)) + os.urandom(400), i, i, i)
-    wait_for(lambda: errors, 10, "the writer to report the full disk")
+    wait_until(lambda: errors, 10, what="the writer to report the full disk")
     assert "No space left" in errors[0]
     assert not thread.put(WRENCH, b"x", 0, 0, 0)  # no more accepted
     with pytest.raises(mcapio.RecordingError, match="No space left"):
@@ -244,7 +244,7 @@ def test_recorder_stops_the_service_with_exit_1_on_a_write_error():
     recorder.attach(rt)
     for i in range(300):
         rt.handler(WRENCH, m.encode(h.wrench(i, i)) + os.urandom(300), i)
-    wait_for(lambda: rt.stop_code is not None, 10, "the recorder to ask for a stop")
+    wait_until(lambda: rt.stop_code is not None, 10, what="the recorder to ask for a stop")
     assert rt.stop_code == 1
     assert "No space left" in rt.errors[0]
     assert json.loads(rt.stats(None))["error"].endswith("No space left on device")
@@ -306,7 +306,7 @@ def test_full_backlog_holds_the_producer_back_instead_of_dropping():
 
     producer = threading.Thread(target=produce)
     producer.start()
-    wait_for(lambda: thread.waits > 0, 10, "the producer to wait for the writer")
+    wait_until(lambda: thread.waits > 0, 10, what="the producer to wait for the writer")
     assert not done.is_set()
     slow.release.set()
     producer.join(30)

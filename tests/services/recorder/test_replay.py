@@ -10,8 +10,9 @@ import pytest
 from common import messages as m
 from services.recorder import mcapio
 from services.recorder.replay import ReplaySettings, parse_remap, remap_key, schedule
+from tests.conftest import find_free_port, loopback_config, wait_until
 from tests.services.recorder import helpers as h
-from tests.services.recorder.conftest import free_port, wait_for
+from tests.services.recorder.conftest import endpoint
 
 WRENCH = "slipgrip/rig0/force/wrench"
 FRAME = "slipgrip/rig0/camera/frame"
@@ -38,10 +39,9 @@ class Listener:
     def __init__(self, session_to_unused=None) -> None:
         import zenoh
 
-        from tests.services.recorder.conftest import zenoh_conf
 
-        self.port = free_port()
-        self.session = zenoh.open(zenoh_conf(listen_port=self.port))
+        self.port = find_free_port()
+        self.session = zenoh.open(loopback_config(listen=(endpoint(self.port),)))
         self.samples: list[tuple[str, bytes]] = []
         self._lock = threading.Lock()
         self._sub = self.session.declare_subscriber("slipgrip/**", self._on_sample)
@@ -101,7 +101,7 @@ def test_replay_key_filter_and_remap(procs, listener, recording):
 
 def test_replay_loop_runs_until_sigint(procs, listener, recording):
     proc = _replay(procs, listener, recording, "--rate", "20", "--loop", "--keys", SLIP)
-    wait_for(lambda: len(listener.got()) >= 50, 60, "two and a half passes of 20 messages")
+    wait_until(lambda: len(listener.got()) >= 50, 60, what="two and a half passes of 20 messages")
     proc.popen.send_signal(signal.SIGINT)
     assert proc.wait(30) == 0, proc.output()
     seqs = [m.decode(p, m.SlipEstimate).seq for _, p in listener.got()]
@@ -178,9 +178,8 @@ def test_replay_into_a_recorder_reproduces_the_recording(procs, recording, tmp_p
 
     import zenoh
 
-    from tests.services.recorder.conftest import zenoh_conf
 
-    port = free_port()
+    port = find_free_port()
     again = tmp_path / "again.mcap"
     recorder = procs(["-m", "services.recorder", "-o", str(again),
                       "--listen", f"tcp/127.0.0.1:{port}"], name="recorder")
@@ -191,14 +190,14 @@ def test_replay_into_a_recorder_reproduces_the_recording(procs, recording, tmp_p
     expected = len(list(mcapio.iter_messages(recording)))
 
     def recorded() -> int:
-        with zenoh.open(zenoh_conf(connect_port=port)) as session:
+        with zenoh.open(loopback_config(connect=(endpoint(port),))) as session:
             for reply in session.get("slipgrip/rig0/recorder/stats", timeout=2.0):
                 if reply.ok is not None:
                     counts = json.loads(reply.ok.payload.to_bytes())["messages"]
                     return sum(n for k, n in counts.items() if not k.endswith("/status"))
         return 0
 
-    wait_for(lambda: recorded() == expected, 30, "the recorder to hold every replayed message")
+    wait_until(lambda: recorded() == expected, 30, what="the recorder to hold every replayed message")
     recorder.popen.send_signal(signal.SIGINT)
     assert recorder.wait(30) == 0, recorder.output()
     for key in (WRENCH, FRAME, SLIP):

@@ -12,8 +12,9 @@ import pytest
 from common import messages as m
 from common.render import render_contact
 from services.recorder.view import overlay_contact
+from tests.conftest import find_free_port, wait_until
 from tests.services.recorder import helpers as h
-from tests.services.recorder.conftest import free_port, wait_for, wait_matching
+from tests.services.recorder.conftest import wait_matching
 from tests.services.recorder.wsclient import BINARY, TEXT, WebSocketClient
 
 FRAME = "slipgrip/rig0/camera/frame"
@@ -31,12 +32,12 @@ def _connect(port: int) -> WebSocketClient:
             return False
         return True
 
-    wait_for(try_connect, 30, "the Foxglove server to accept connections")
+    wait_until(try_connect, 30, what="the Foxglove server to accept connections")
     return holder[0]
 
 
 def test_websocket_client_subscribes_and_receives_a_frame(procs, session_to):
-    zport, wport = free_port(), free_port()
+    zport, wport = find_free_port(), find_free_port()
     view = procs(["-m", "services.recorder.view", "--listen", f"tcp/127.0.0.1:{zport}",
            "--port", str(wport), "--image-rate-hz", "100"], name="view")
     session = session_to(zport)
@@ -124,7 +125,7 @@ def test_port_in_use_is_a_clear_error_and_exit_1(procs):
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        view = procs(["-m", "services.recorder.view", "--listen", f"tcp/127.0.0.1:{free_port()}",
+        view = procs(["-m", "services.recorder.view", "--listen", f"tcp/127.0.0.1:{find_free_port()}",
                       "--port", str(port)], name="view")
         assert view.wait(30) == 1
     assert "is another `slipgrip view` running?" in view.output()
