@@ -79,7 +79,6 @@ class GripController:
         self.reflex_gain = reflex_gain
         self.reflexes = 0
         self.settings = settings
-        self.mu_prior = mu_prior
         self.load_lead_s = load_lead_s
         self.load_rate_filter_s = load_rate_filter_s
         self.load_rate_n_per_s = 0.0

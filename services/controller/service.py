@@ -56,7 +56,6 @@ class ControllerService:
             reflex_gain=settings.reflex_gain,
         )
         self.rt: Runtime | None = None
-        self.last_wrench: Wrench | None = None
         self.estimates_seen = 0
 
     def attach(self, rt: Runtime) -> None:
@@ -69,7 +68,6 @@ class ControllerService:
         """Nothing to make safe here: the motor service owns the drive."""
 
     def on_wrench(self, msg: Wrench) -> None:
-        self.last_wrench = msg
         if not msg.valid:
             return
         decision = self.core.on_load(math.hypot(msg.force_n[0], msg.force_n[1]), msg.stamp_ns)

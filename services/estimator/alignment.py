@@ -65,14 +65,6 @@ class WrenchBuffer:
     def __len__(self) -> int:
         return len(self._samples)
 
-    @property
-    def newest_ns(self) -> int | None:
-        return self._stamps[-1] if self._stamps else None
-
-    @property
-    def oldest_ns(self) -> int | None:
-        return self._stamps[0] if self._stamps else None
-
     def add(self, sample: WrenchSample) -> bool:
         """Insert a sample; False (and counted) when it duplicates one already held."""
         if sample.seq in self._recent_seqs:

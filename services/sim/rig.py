@@ -120,10 +120,6 @@ class RigService:
             return 0.0
         return (self.rt.now_ns() - self._t0_ns) * 1e-9
 
-    @property
-    def start_ns(self) -> int | None:
-        return self._t0_ns
-
     def on_start_query(self, payload: bytes | None) -> bytes:
         assert self.rt is not None
         if self._t0_ns is None:

@@ -17,7 +17,7 @@ from typing import Any
 
 from common import keys
 from common.errors import MessageError
-from common.messages import GripCommand, SimTruth, SlipEstimate, decode
+from common.messages import SimTruth, SlipEstimate, decode
 from services.recorder.mcapio import iter_messages
 from services.sim.world import LoadProfile
 
@@ -154,8 +154,6 @@ def summarize(
                 if est.valid:
                     slip_t.append((est.stamp_ns - start_ns) * 1e-9)
                     slip_phi.append(est.phi)
-            elif key == keys.GRIP:
-                decode(m.payload, GripCommand)
         except MessageError:
             continue
     truth_phi_series.t, truth_phi_series.v = truth_t, [min(p, 10.0) for p in truth_phi]
