@@ -14,6 +14,7 @@ optionally a CSV.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import logging
 import math
@@ -60,23 +61,28 @@ def run_offline(
     """Estimate over a recording; returns (estimates, recording seconds, wall seconds)."""
     settings = estimator_settings(args, rig_settings(args))
     rig = args.rig
-    first_seq = getattr(args, "first_frame_seq", None)
-    if first_seq is None:
-        first_seq = _first_live_frame_seq(input_path, rig)
-    retare_at = _live_retares(input_path, rig)
-    inputs = []
+    # one pass: the inputs (of the first rig that has any, unless --rig says which)
+    # and the live estimates, which say where to start and where to re-tare
+    recorded: list[tuple[int, str, bytes, int]] = []
+    live: list[SlipEstimate] = []
     for m in iter_messages(input_path):
         try:
             msg_rig, rest = keys.split_key(m.key)
         except ValueError:
             continue
-        if rest not in (keys.FRAME, keys.WRENCH):
-            continue
-        if rig is None:
-            rig = msg_rig
-        if msg_rig != rig or (rest == keys.FRAME and m.seq < first_seq):
-            continue
-        inputs.append((m.log_time_ns, rest, m.payload))
+        if rest in (keys.FRAME, keys.WRENCH):
+            if rig is None:
+                rig = msg_rig
+            if msg_rig == rig:
+                recorded.append((m.log_time_ns, rest, m.payload, m.seq))
+        elif rest == keys.SLIP and (rig is None or msg_rig == rig):
+            with contextlib.suppress(MessageError):
+                live.append(decode(m.payload, SlipEstimate))
+    first_seq = getattr(args, "first_frame_seq", None)
+    if first_seq is None:
+        first_seq = live[0].frame_seq if live else 0
+    retare_at = _retares(live)
+    inputs = [(t, k, p) for t, k, p, seq in recorded if not (k == keys.FRAME and seq < first_seq)]
     if not any(k == keys.FRAME for _, k, _ in inputs):
         raise ConfigError(f"{input_path}: no {keys.FRAME} messages{f' for rig {rig}' if rig else ''}")
     assert rig is not None
@@ -115,23 +121,15 @@ def run_offline(
     return estimates, duration_s, wall_s
 
 
-def _live_retares(path: str, rig: str | None) -> set[int]:
+def _retares(live: list[SlipEstimate]) -> set[int]:
     """The frames at which the live estimator started a new template on request (its
     queryable): the first of each run of ``re_registering_template``."""
     out, previous = set(), None
-    for payload in live_estimates(path, rig):
-        est = decode(payload, SlipEstimate)
+    for est in live:
         if est.reason == "re_registering_template" and previous != "re_registering_template":
             out.add(est.frame_seq)
         previous = est.reason
     return out
-
-
-def _first_live_frame_seq(path: str, rig: str | None) -> int:
-    """The frame seq of the first live estimate (0 if there is none)."""
-    for payload in live_estimates(path, rig):
-        return decode(payload, SlipEstimate).frame_seq
-    return 0
 
 
 def _write_csv(path: Path, estimates: list[SlipEstimate]) -> None:
