@@ -47,14 +47,14 @@ class InProcessRuntime(_BaseRuntime):
         self._bus._subscriptions.append((self, key_expr, deliver))
 
     def _add_timer(self, timer: Timer, first_delay_ns: int) -> None:
-        self._bus._schedule(self._bus.now_ns + first_delay_ns, self, lambda: self._fire(timer))
+        self._bus._schedule(self._bus.now_ns + first_delay_ns, self, lambda: self._fire(timer), timer=True)
 
     def _fire(self, timer: Timer) -> None:
         if timer.cancelled:
             return
         if timer.period_ns is not None:
             # Re-arm first, so a timer that cancels itself or raises stays well-defined.
-            self._bus._schedule(self._bus.now_ns + timer.period_ns, self, lambda: self._fire(timer))
+            self._bus._schedule(self._bus.now_ns + timer.period_ns, self, lambda: self._fire(timer), timer=True)
         self._run_timer(timer)
 
     def _add_queryable(self, full_key: str, handler: Callable[[bytes | None], bytes]) -> None:
@@ -92,7 +92,7 @@ class InProcessBus:
         self.latency_ns = latency_ns
         self._raise_errors = raise_errors
         self._status_period_s = status_period_s
-        self._heap: list[tuple[int, int, InProcessRuntime, Callable[[], None]]] = []
+        self._heap: list[tuple[int, int, int, InProcessRuntime, Callable[[], None]]] = []
         self._order = itertools.count()
         self._lock = threading.Lock()
         self._subscriptions: list[tuple[InProcessRuntime, str, Callable[[str, bytes, int], None]]] = []
@@ -135,7 +135,7 @@ class InProcessBus:
         with self._lock:
             if not self._heap:
                 return False
-            t_ns, _, rt, fn = heapq.heappop(self._heap)
+            t_ns, _, _, rt, fn = heapq.heappop(self._heap)
         self._now_ns = max(self._now_ns, t_ns)
         if not rt.closed:
             try:
@@ -196,10 +196,15 @@ class InProcessBus:
 
     # -- internals
 
-    def _schedule(self, t_ns: int | None, rt: InProcessRuntime, fn: Callable[[], None]) -> None:
+    def _schedule(
+        self, t_ns: int | None, rt: InProcessRuntime, fn: Callable[[], None], timer: bool = False
+    ) -> None:
+        """Queue ``fn`` at ``t_ns`` (now if None). At equal times messages and call_soon
+        work run before timers, as on ZenohRuntime: no deadline timer overtakes the
+        message it waits for."""
         with self._lock:
             when = self._now_ns if t_ns is None else t_ns
-            heapq.heappush(self._heap, (when, next(self._order), rt, fn))
+            heapq.heappush(self._heap, (when, int(timer), next(self._order), rt, fn))
 
     def _matches(self, expr: str, key: str) -> bool:
         hit = self._match_cache.get((expr, key))

@@ -109,7 +109,6 @@ class EstimatorService:
         self._last_frame: tuple[int, int] | None = None  # (seq, stamp) of the newest frame
         self._last_dot_px: tuple[float, float] | None = None
         self.gross_slips = 0
-        self._expiry_queued = False
         self.dropped_too_old = 0
         self.dropped_duplicate = 0
         self.published = 0
@@ -156,19 +155,9 @@ class EstimatorService:
         self._resolve_pending()
 
     def on_tick(self) -> None:
-        """Time out the frames whose wrench is late; decided behind the work already queued.
-
-        The runtime runs a due timer before queued messages, so the wrench a frame waits
-        for may be in the queue when its deadline passes: the expiry is handed to
-        ``call_soon``, which runs after that wrench, and a frame times out only when no
-        wrench reached its stamp before the deadline and the queue was drained."""
-        assert self.rt is not None
-        if self._pending and self.rt.now_ns() >= self._pending[0].deadline_ns and not self._expiry_queued:
-            self._expiry_queued = True
-            self.rt.call_soon(self._expire_pending)
-
-    def _expire_pending(self) -> None:
-        self._expiry_queued = False
+        """Time out the frames whose wrench is late. Both runtimes run a message that
+        arrived before this tick was due ahead of it, so a wrench already on its way
+        is taken before the frame that waits for it times out."""
         self._resolve_pending(expire=True)
 
     def on_frame(self, msg: Frame) -> None:
