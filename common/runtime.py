@@ -24,6 +24,7 @@ when they are under its prefix, full otherwise.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import heapq
 import itertools
 import logging
@@ -44,6 +45,7 @@ from common import keys
 from common.errors import ConfigError, DeviceError, DeviceTimeoutError, MessageError
 from common.messages import Message, Status, decode, encode
 from common.transport import zenoh_config_from_args
+from common.tuning import CpuLatencyRequest, set_rt_priority, tuning_settings
 
 log = logging.getLogger(__name__)
 
@@ -569,7 +571,9 @@ def run_service(service: Service, args: argparse.Namespace, name: str | None = N
     Opens a ZenohRuntime (the service name is ``name``, else ``service.name``, else the
     class name without "Service", lower-case), calls ``service.attach(rt)``, runs the
     service loop on this thread until SIGINT/SIGTERM or ``rt.request_stop()``, then
-    calls ``service.close()`` and closes the session. Returns 0 on a clean stop, 2 on
+    calls ``service.close()`` and closes the session. The flags of
+    ``common.tuning.add_tuning_args``, where the program has them, are applied for
+    the service's lifetime. Returns 0 on a clean stop, 2 on
     bad flags, 1 if attach/close raised (the error is logged); a second signal exits
     at once with 1.
     """
@@ -590,12 +594,22 @@ def run_service(service: Service, args: argparse.Namespace, name: str | None = N
             os._exit(1)  # the operator insists: the clean stop is stuck
         rt.request_stop(0)
 
+    try:
+        tuning = tuning_settings(args)
+    except ConfigError as err:
+        log.error("%s: %s", service_name, err)
+        return 2
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     code = 0
+    latency = contextlib.ExitStack()
     try:
+        if tuning.cpu_dma_latency_us is not None:
+            latency.enter_context(CpuLatencyRequest(tuning.cpu_dma_latency_us))
         rt.open()
         try:
             service.attach(rt)
+            if tuning.rt_priority is not None:
+                set_rt_priority(tuning.rt_priority)  # this thread runs the service
             code = rt.run()
         except Exception:
             log.exception("%s failed", service_name)
@@ -611,6 +625,7 @@ def run_service(service: Service, args: argparse.Namespace, name: str | None = N
         code = 2
     finally:
         rt.close()
+        latency.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     log.info("%s stopped (exit %s)", service_name, code)

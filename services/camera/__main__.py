@@ -19,6 +19,7 @@ from common.config import load_rig_toml, rig_settings
 from common.errors import ConfigError, DeviceError
 from common.runtime import run_service
 from common.transport import add_common_args
+from common.tuning import add_tuning_args
 
 from .camera import CameraConfig, camera_backends, config_class, make_camera
 from .service import CameraService
@@ -41,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Publish grey camera frames (Frame, mono8) on slipgrip/<rig>/camera/frame.",
     )
     add_common_args(parser)
+    add_tuning_args(parser)
     group = parser.add_argument_group("camera")
     group.add_argument(
         "--source", choices=camera_backends(), default=None,

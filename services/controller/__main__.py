@@ -9,12 +9,14 @@ import sys
 from common.errors import ConfigError
 from common.runtime import run_service
 from common.transport import add_common_args
+from common.tuning import add_tuning_args
 from services.controller.service import ControllerService, add_controller_args, controller_settings
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="slipgrip run controller", description="slip estimates -> grip commands")
     add_common_args(p)
+    add_tuning_args(p)
     add_controller_args(p)
     return p
 

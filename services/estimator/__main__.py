@@ -10,12 +10,14 @@ from common.config import add_rig_args, rig_settings
 from common.errors import ConfigError
 from common.runtime import run_service
 from common.transport import add_common_args
+from common.tuning import add_tuning_args
 from services.estimator.service import EstimatorService, add_estimator_args, estimator_settings
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="slipgrip run estimator", description="frames + wrench -> slip estimates")
     add_common_args(p)
+    add_tuning_args(p)
     add_rig_args(p)
     add_estimator_args(p)
     return p

@@ -9,6 +9,7 @@ import sys
 from common.errors import ConfigError
 from common.runtime import run_service
 from common.transport import add_common_args
+from common.tuning import add_tuning_args
 from services.force.service import ForceService, add_force_args, force_settings
 
 
@@ -18,6 +19,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="ATI Net CAN OEM F/T sensor on CAN -> Wrench on force/wrench",
     )
     add_common_args(parser)
+    add_tuning_args(parser)
     add_force_args(parser)
     return parser
 

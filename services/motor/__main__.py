@@ -12,6 +12,7 @@ from common.canbus import add_can_args, open_bus
 from common.errors import ConfigError, DeviceError
 from common.runtime import run_service
 from common.transport import add_common_args
+from common.tuning import add_tuning_args
 from services.motor.master import Epos4Master, MasterConfig
 from services.motor.service import MotorService, MotorSettings
 
@@ -25,6 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Motor service: CANopen master for a Maxon EPOS4 in cyclic synchronous "
         "torque mode.")
     add_common_args(parser)
+    add_tuning_args(parser)
     add_can_args(parser)
     g = parser.add_argument_group("drive")
     g.add_argument("--node-id", type=int, default=1, help="CANopen node id (default 1)")

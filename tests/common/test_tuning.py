@@ -1,0 +1,97 @@
+"""Real-time tuning: the PM QoS CPU latency request and SCHED_FIFO, held by a real
+service process for its lifetime and released when it stops."""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import threading
+from collections.abc import Callable
+
+import pytest
+import zenoh
+
+from common.errors import ConfigError
+from common.tuning import (
+    CPU_DMA_LATENCY,
+    CpuLatencyRequest,
+    TuningSettings,
+    current_cpu_latency_us,
+    set_rt_priority,
+)
+from tests.conftest import ProcessManager
+from tests.services.pipeline.test_processes import AliveWatcher, service_args
+
+
+def _pm_qos_usable() -> bool:
+    return os.access(CPU_DMA_LATENCY, os.R_OK | os.W_OK)
+
+
+needs_pm_qos = pytest.mark.skipif(not _pm_qos_usable(), reason=f"{CPU_DMA_LATENCY} not readable and writable here (needs root)")
+
+
+def _fifo_allowed() -> bool:
+    try:
+        return os.sched_get_priority_max(os.SCHED_FIFO) > 0 and (os.geteuid() == 0)
+    except (AttributeError, OSError):
+        return False
+
+
+def test_bad_settings_are_config_errors() -> None:
+    with pytest.raises(ConfigError, match="--cpu-dma-latency-us"):
+        TuningSettings(cpu_dma_latency_us=-1)
+    with pytest.raises(ConfigError, match="--rt-priority"):
+        TuningSettings(rt_priority=100)
+
+
+@needs_pm_qos
+def test_the_request_holds_while_open_and_goes_with_it() -> None:
+    before = current_cpu_latency_us()
+    value = min(before - 1, 123)  # below what is in force, so it is what the kernel applies
+    with CpuLatencyRequest(value) as req:
+        assert req.held
+        assert current_cpu_latency_us() == value
+    assert current_cpu_latency_us() == before
+
+
+def test_a_request_that_cannot_be_made_warns_and_runs_untuned(tmp_path, caplog) -> None:
+    with caplog.at_level(logging.WARNING, logger="common.tuning"), \
+            CpuLatencyRequest(0, device=str(tmp_path / "no-such-device")) as req:
+        assert not req.held
+    assert "running untuned" in caplog.text and "No such file" in caplog.text
+
+
+@pytest.mark.skipif(not _fifo_allowed(), reason="SCHED_FIFO needs root here")
+def test_rt_priority_is_set_on_the_calling_thread_only() -> None:
+    seen: dict[str, int] = {}
+
+    def worker() -> None:
+        assert set_rt_priority(7)
+        seen["policy"] = os.sched_getscheduler(0)
+        seen["priority"] = os.sched_getparam(0).sched_priority
+
+    t = threading.Thread(target=worker)
+    t.start()
+    t.join()
+    assert seen == {"policy": os.SCHED_FIFO, "priority": 7}
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # this thread is untouched
+
+
+@needs_pm_qos
+@pytest.mark.skipif(not _fifo_allowed(), reason="SCHED_FIFO needs root here")
+def test_a_service_holds_both_while_it_runs(
+    processes: ProcessManager, zenoh_router: str, open_session: Callable[..., zenoh.Session], rig_name: str
+) -> None:
+    before = current_cpu_latency_us()
+    value = min(before - 1, 77)
+    watcher = AliveWatcher(open_session(connect=[zenoh_router]), rig_name)
+    proc = processes.python(*service_args("services.controller", rig_name, zenoh_router,
+                                          "--cpu-dma-latency-us", str(value), "--rt-priority", "5"),
+                            name="controller")
+    watcher.wait(["controller"], [proc])
+    assert current_cpu_latency_us() == value
+    assert os.sched_getscheduler(proc.pid) == os.SCHED_FIFO  # the main thread runs the service
+    assert os.sched_getparam(proc.pid).sched_priority == 5
+    assert proc.stop(signal.SIGTERM) == 0, proc.output()
+    assert current_cpu_latency_us() == before
