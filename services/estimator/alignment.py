@@ -2,9 +2,16 @@
 
 A bounded buffer of wrench samples ordered by ``stamp_ns``. The wrench at a
 frame's capture time is interpolated linearly between the two samples around
-it; both must lie within ``max_skew_ns`` of the frame. Out-of-order samples are
-inserted in place; a duplicate (same stamp, or same seq as one already held) is
-ignored and counted.
+it; both must lie within ``max_skew_ns`` of the frame. With ``extrapolate`` a
+time beyond the newest sample is not waited for: the least-squares line
+through the samples of the last ``max_skew_ns`` before it (at least two) is
+extended to it. A hold of the newest sample would not do: alpha, about
+delta / f_l, spans only 2/3..1 over all of phi, so a load 0.7 % off (a 4 ms old
+sample on the 1.6 N/s ramp of tests/services/pipeline) moves phi by 0.036 at
+phi 0.2; the line has no such bias on a ramp. It extends the sensor's noise
+too: with two samples, by up to 2.2 times at one period past the newest.
+Out-of-order samples are inserted in place; a duplicate (same stamp, or same
+seq as one already held) is ignored and counted.
 """
 
 from __future__ import annotations
@@ -90,13 +97,15 @@ class WrenchBuffer:
             self._samples.popleft()
         return True
 
-    def lookup(self, stamp_ns: int) -> tuple[Lookup, Aligned | None]:
-        """The wrench at ``stamp_ns``, or why not."""
+    def lookup(self, stamp_ns: int, extrapolate: bool = False) -> tuple[Lookup, Aligned | None]:
+        """The wrench at ``stamp_ns``, or why not. With ``extrapolate``, a time past
+        the newest sample gets the line through the samples of the last
+        ``max_skew_ns`` before it, if there are two or more (skew: the newest's age)."""
         stamps = self._stamps
         if not stamps:
             return Lookup.EMPTY, None
         if stamp_ns > stamps[-1]:
-            return Lookup.WAIT, None
+            return self._extrapolate(stamp_ns) if extrapolate else (Lookup.WAIT, None)
         if stamp_ns < stamps[0]:
             return Lookup.TOO_OLD, None
         i = bisect.bisect_left(stamps, stamp_ns)
@@ -112,6 +121,33 @@ class WrenchBuffer:
         if not (before.valid and after.valid):
             return Lookup.INVALID_SAMPLE, None
         w = (stamp_ns - before.stamp_ns) / (after.stamp_ns - before.stamp_ns)
-        force = tuple(b + w * (a - b) for b, a in zip(before.force_n, after.force_n, strict=True))
-        torque = tuple(b + w * (a - b) for b, a in zip(before.torque_nm, after.torque_nm, strict=True))
-        return Lookup.OK, Aligned(force, torque, skew)  # type: ignore[arg-type]
+        return Lookup.OK, _blend(before, after, w, skew)
+
+    def _extrapolate(self, stamp_ns: int) -> tuple[Lookup, Aligned | None]:
+        window = []
+        for sample in reversed(self._samples):
+            if stamp_ns - sample.stamp_ns > self.max_skew_ns:
+                break
+            window.append(sample)
+        if len(window) < 2:
+            return Lookup.WAIT, None  # no trend to extend: wait for the sample after
+        if not all(s.valid for s in window):
+            return Lookup.INVALID_SAMPLE, None
+        t = [(s.stamp_ns - stamp_ns) * 1e-9 for s in window]
+        t_mean = sum(t) / len(t)
+        stt = sum((ti - t_mean) ** 2 for ti in t)
+
+        def at_stamp(values: list[float]) -> float:
+            mean = sum(values) / len(values)
+            slope = sum((ti - t_mean) * (v - mean) for ti, v in zip(t, values, strict=True)) / stt
+            return mean - slope * t_mean  # the line at t = 0, the stamp
+
+        force = tuple(at_stamp([s.force_n[k] for s in window]) for k in range(3))
+        torque = tuple(at_stamp([s.torque_nm[k] for s in window]) for k in range(3))
+        return Lookup.OK, Aligned(force, torque, stamp_ns - window[0].stamp_ns)  # type: ignore[arg-type]
+
+
+def _blend(before: WrenchSample, after: WrenchSample, w: float, skew: int) -> Aligned:
+    force = tuple(b + w * (a - b) for b, a in zip(before.force_n, after.force_n, strict=True))
+    torque = tuple(b + w * (a - b) for b, a in zip(before.torque_nm, after.torque_nm, strict=True))
+    return Aligned(force, torque, skew)  # type: ignore[arg-type]

@@ -15,6 +15,16 @@ between its neighbours), and invert for phi (common.estimation). A frame whose
 wrench has not arrived yet waits up to ``max_wait_ms``; every failure is
 published as an invalid estimate with its reason, except frames older than the
 wrench buffer, which are dropped and counted.
+
+``alignment``: "interpolate" (the default) waits for the sample after the stamp,
+so the estimate depends on the stamps alone and a replay reproduces it bit for
+bit. "extrapolate" does not wait when two or more samples lie within
+``max_skew_ms`` before the stamp: it extends their line to it (see
+alignment.py), saving up to one wrench period of latency (a camera that
+publishes at its capture time is always ahead of the sample after it), at the
+cost of more of the sensor's noise; the estimate then depends on when the
+samples arrived. A camera with a delivery latency above the wrench's gets the
+same interpolated estimates either way.
 """
 
 from __future__ import annotations
@@ -33,13 +43,14 @@ from common.config import RigSettings
 from common.errors import ConfigError, ContactImageError
 from common.estimation import SlipResult, estimate_slip
 from common.messages import Frame, SlipEstimate, Wrench
-from common.runtime import Runtime
+from common.runtime import Runtime, Timer
 from common.vision import ContactMeasurement, Template, analyze_contact, load_image
 from services.estimator.alignment import Aligned, Lookup, WrenchBuffer, WrenchSample
 
 log = logging.getLogger(__name__)
 
 NAN = math.nan
+ALIGNMENTS = ("interpolate", "extrapolate")
 
 
 @dataclass(frozen=True)
@@ -49,6 +60,7 @@ class EstimatorSettings:
     rig: RigSettings = field(default_factory=RigSettings)
     max_skew_ms: float = 5.0
     max_wait_ms: float = 20.0
+    alignment: str = "interpolate"
     template_frames: int = 10
     template_file: str | None = None
     wrench_buffer: int = 4096
@@ -66,6 +78,8 @@ class EstimatorSettings:
     def __post_init__(self) -> None:
         if not self.max_skew_ms > 0:
             raise ConfigError(f"max_skew_ms = {self.max_skew_ms!r}: must be > 0")
+        if self.alignment not in ALIGNMENTS:
+            raise ConfigError(f"alignment = {self.alignment!r}: must be one of {', '.join(ALIGNMENTS)}")
         if not self.max_wait_ms >= 0:
             raise ConfigError(f"max_wait_ms = {self.max_wait_ms!r}: must be >= 0")
         if not 1 <= self.template_frames <= 10_000:
@@ -89,6 +103,7 @@ class _Pending:
     measurement: ContactMeasurement
     ecc: tuple[float, float]
     dot_shift_px: float | None
+    timeout: Timer | None = None  # fires at the deadline; cancelled once resolved
 
 
 class EstimatorService:
@@ -102,6 +117,7 @@ class EstimatorService:
         self._threshold: int | str = "auto" if vision.threshold is None else vision.threshold
         self.buffer = WrenchBuffer(settings.wrench_buffer, int(settings.max_skew_ms * 1e6))
         self._wrench_latency_ns = int(settings.wrench_latency_ms * 1e6)
+        self._extrapolate = settings.alignment == "extrapolate"
         self.template: Template | None = None
         self._template_images: list[np.ndarray] = []
         self._registering_reason = "registering_template"
@@ -123,7 +139,6 @@ class EstimatorService:
         rt.subscribe(keys.WRENCH, Wrench, self.on_wrench)
         rt.subscribe(keys.FRAME, Frame, self.on_frame)
         rt.queryable("estimator/template", self.on_template_query)
-        rt.every(max(self.settings.max_wait_ms / 4.0, 1.0) * 1e-3, self.on_tick)
 
     def close(self) -> None:
         """Publish what is still waiting, as timed out, so no frame goes unanswered."""
@@ -154,10 +169,10 @@ class EstimatorService:
         )
         self._resolve_pending()
 
-    def on_tick(self) -> None:
-        """Time out the frames whose wrench is late. Both runtimes run a message that
-        arrived before this tick was due ahead of it, so a wrench already on its way
-        is taken before the frame that waits for it times out."""
+    def on_deadline(self) -> None:
+        """Time out the frames whose wrench is late (a frame's timer, at its deadline).
+        Both runtimes run a message that arrived before a timer was due ahead of it, so
+        a wrench already on its way is taken before the frame that waits for it times out."""
         self._resolve_pending(expire=True)
 
     def on_frame(self, msg: Frame) -> None:
@@ -205,23 +220,29 @@ class EstimatorService:
             return
         assert self.rt is not None
         deadline = self.rt.now_ns() + int(self.settings.max_wait_ms * 1e6)
-        self._pending.append(_Pending(msg.seq, msg.stamp_ns, deadline, measurement, ecc, shift))
+        pending = _Pending(msg.seq, msg.stamp_ns, deadline, measurement, ecc, shift)
+        self._pending.append(pending)
         self._resolve_pending()
+        if self._pending and self._pending[-1] is pending:  # it waits: wake at its deadline
+            pending.timeout = self.rt.call_later(self.settings.max_wait_ms * 1e-3, self.on_deadline)
 
     # ------------------------------------------------------------------ output
     def _resolve_pending(self, expire: bool = False) -> None:
         """Publish the waiting frames whose wrench is there, in frame order; with
-        ``expire`` (only from the tick, see ``on_tick``) also those past their deadline."""
+        ``expire`` (only from a deadline timer, see ``on_deadline``) also those past
+        their deadline."""
         if not self._pending:
             return
         assert self.rt is not None
         now = self.rt.now_ns()
         while self._pending:
             p = self._pending[0]
-            status, aligned = self.buffer.lookup(p.stamp_ns)
+            status, aligned = self.buffer.lookup(p.stamp_ns, extrapolate=self._extrapolate)
             if status in (Lookup.WAIT, Lookup.EMPTY) and not (expire and now >= p.deadline_ns):
                 return  # frames resolve in order: the rest are newer still
             self._pending.popleft()
+            if p.timeout is not None:
+                p.timeout.cancel()
             if status is Lookup.OK:
                 assert aligned is not None
                 self._publish_estimate(p, aligned)
@@ -312,6 +333,10 @@ def add_estimator_args(parser: argparse.ArgumentParser) -> None:
                    help="a wrench neighbour farther than this from the frame stamp: invalid (%(default)s)")
     g.add_argument("--max-wait-ms", type=float, default=d.max_wait_ms,
                    help="how long a frame waits for the wrench to reach its stamp (%(default)s)")
+    g.add_argument("--alignment", choices=ALIGNMENTS, default=d.alignment,
+                   help="interpolate: wait for the wrench sample after the frame's stamp; extrapolate: "
+                        "extend the line through the samples of the last --max-skew-ms instead, no wait "
+                        "(lower latency, not reproducible by a replay) (%(default)s)")
     g.add_argument("--template-frames", type=int, default=d.template_frames,
                    help="neutral frames averaged into the template (%(default)s)")
     g.add_argument("--template", default=None, metavar="FILE",
@@ -333,6 +358,7 @@ def estimator_settings(args: argparse.Namespace, rig: RigSettings) -> EstimatorS
         rig=rig,
         max_skew_ms=args.max_skew_ms,
         max_wait_ms=args.max_wait_ms,
+        alignment=args.alignment,
         template_frames=args.template_frames,
         template_file=args.template,
         displacement_noise_px=args.displacement_noise_px,

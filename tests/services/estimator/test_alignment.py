@@ -50,3 +50,28 @@ def test_out_of_order_and_duplicates():
     assert not b.add(_s(7, 14, 9.0))  # same stamp
     assert b.duplicates == 2
     assert b.lookup(13 * MS)[1].force_n[0] == pytest.approx(3.0)
+
+
+def test_extrapolation_extends_the_recent_line_and_never_beats_interpolation():
+    b = WrenchBuffer(max_skew_ns=5 * MS)
+    b.add(_s(0, 8, 0.0))
+    b.add(_s(1, 10, 1.0))
+    b.add(_s(2, 12, 2.0))  # a ramp of 0.5 per ms
+    assert b.lookup(13 * MS)[0] is Lookup.WAIT  # the default waits for the sample after
+    status, w = b.lookup(13 * MS, extrapolate=True)
+    assert status is Lookup.OK
+    assert w.force_n == pytest.approx((2.5, 5.0, -1.0))  # on the line, not held at 2.0
+    assert w.skew_ns == 1 * MS  # the newest sample's age
+    # only the samples of the last max_skew count: from 13.5 ms, the one at 8 ms is out
+    off = WrenchBuffer(max_skew_ns=5 * MS)
+    for i, (t, fx) in enumerate([(8, 100.0), (10, 1.0), (12, 2.0)]):
+        off.add(_s(i, t, fx))
+    assert off.lookup(int(13.5 * MS), extrapolate=True)[1].force_n[0] == pytest.approx(2.75)
+    assert b.lookup(11 * MS, extrapolate=True)[1].force_n[0] == pytest.approx(1.5)  # bracketed: interpolated
+    lone = WrenchBuffer(max_skew_ns=5 * MS)
+    lone.add(_s(0, 0, 1.0))
+    lone.add(_s(1, 10, 1.0))
+    assert lone.lookup(12 * MS, extrapolate=True)[0] is Lookup.WAIT  # one sample in the window: no trend
+    b.add(_s(3, 13, 5.0, valid=False))
+    assert b.lookup(14 * MS, extrapolate=True)[0] is Lookup.INVALID_SAMPLE
+    assert WrenchBuffer().lookup(0, extrapolate=True)[0] is Lookup.EMPTY

@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from common import keys
 from common.inprocess import InProcessBus
 from common.messages import Frame, SlipEstimate, Wrench
@@ -72,3 +74,47 @@ def test_template_query_re_registers():
         bus.runtime("feeder").publish(keys.FRAME, Frame.from_image(img, bus.now_ns + 1))
         bus.run_for(0.01)
         assert [e.reason for e in out] == ["re_registering_template"]  # a recording shows the re-tare
+
+
+def _publish_times(alignment):
+    """A frame stamped 1 ms after the newest wrench sample, the next sample 1 ms
+    later: the frame's stamp, and the bus time and estimate of its publication
+    under ``alignment``."""
+    out: list[tuple[int, SlipEstimate]] = []
+    with InProcessBus(start_ns=T0) as bus:
+        bus.add(EstimatorService(EstimatorSettings(template_frames=1, alignment=alignment)))
+        bus.runtime("probe").subscribe(keys.SLIP, SlipEstimate, lambda e: out.append((bus.now_ns, e)))
+        feeder = bus.runtime("feeder")
+
+        def wrench(load_n):
+            feeder.publish(keys.WRENCH, Wrench(stamp_ns=bus.now_ns, force_n=(0.0, load_n, -GRIP_N),
+                                               torque_nm=(0.0, 0.0, 0.0), status=0, valid=True))
+
+        neutral = render_contact(radius_px=A_PX, noise_sigma=2.0, rng=1)
+        loaded = render_contact(radius_px=A_PX, offset_px=(0.0, DELTA_PX), noise_sigma=2.0, rng=2)
+        wrench(0.0)
+        bus.run_for(0.001)
+        feeder.publish(keys.FRAME, Frame.from_image(neutral, bus.now_ns))  # the template
+        for _ in range(20):
+            bus.run_for(0.002)
+            wrench(LOAD_N)
+        bus.run_for(0.001)
+        frame_ns = bus.now_ns
+        feeder.publish(keys.FRAME, Frame.from_image(loaded, frame_ns))
+        bus.run_for(0.001)
+        wrench(1.1 * LOAD_N)  # the sample after the frame: the load rose by 10 %
+        bus.run_for(0.05)
+    assert len(out) == 2, out  # the template frame's and the loaded frame's
+    return frame_ns, out[1]
+
+
+def test_extrapolation_does_not_wait_for_the_sample_after_the_frame():
+    frame_ns, (t_interp, interp) = _publish_times("interpolate")
+    _, (t_extra, extra) = _publish_times("extrapolate")
+    assert t_interp >= frame_ns + MS  # it waited for the sample after the frame
+    assert t_extra < frame_ns + MS  # it did not
+    assert extra.wrench_skew_ns == MS  # the newest sample's age
+    assert extra.tangential_force_n == pytest.approx(LOAD_N)  # the line of a constant load
+    assert interp.tangential_force_n == pytest.approx(1.05 * LOAD_N)  # halfway to the next sample
+    assert interp.wrench_skew_ns == MS
+    assert extra.valid and abs(extra.phi - PHI) < 0.05

@@ -3,8 +3,9 @@
 The camera plays the rendered loading sequence (case.py) from PNG files at 30 fps; the
 wrench publisher (wrench_publisher.py) follows the load at 500 Hz, T0 being the stamp of
 frame 0. A test session records every payload on the rig exactly as received. Then:
-one estimate per frame, phi against the rendered truth, the current command's direction,
-and the recorded inputs replayed through the in-process runtime give bit-identical
+one estimate per frame, phi against the rendered truth, the current command's direction
+(with the estimator's default alignment and with ``--alignment extrapolate``), and, for the
+default, the recorded inputs replayed through the in-process runtime give bit-identical
 estimates and commands.
 """
 
@@ -15,8 +16,9 @@ import dataclasses
 import signal
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -165,8 +167,18 @@ def stop_all(procs: Iterable[ServiceProcess], sig: int = signal.SIGINT) -> dict[
 
 
 @pytest.fixture(scope="module")
-def pipeline(tmp_path_factory: pytest.TempPathFactory) -> Iterator[PipelineRun]:
-    tmp = tmp_path_factory.mktemp("pipeline")
+def pipeline(tmp_path_factory: pytest.TempPathFactory) -> PipelineRun:
+    """The processes with the estimator's default alignment (interpolate)."""
+    return run_pipeline(tmp_path_factory.mktemp("pipeline"), "interpolate")
+
+
+@pytest.fixture(scope="module")
+def pipeline_extrapolated(tmp_path_factory: pytest.TempPathFactory) -> PipelineRun:
+    """The same with ``--alignment extrapolate``, which does not wait for the wrench."""
+    return run_pipeline(tmp_path_factory.mktemp("pipeline-extrapolated"), "extrapolate")
+
+
+def run_pipeline(tmp: Path, alignment: str) -> PipelineRun:
     frame_paths = case.write_frames(tmp / "frames")
     rig = f"p{time.time_ns() % 10**12}"
     endpoint = f"tcp/127.0.0.1:{find_free_port()}"
@@ -176,7 +188,7 @@ def pipeline(tmp_path_factory: pytest.TempPathFactory) -> Iterator[PipelineRun]:
         recorder = Recorder(session, rig)
         watcher = AliveWatcher(session, rig)
         try:
-            est = manager.python(*service_args("services.estimator", rig, endpoint,
+            est = manager.python(*service_args("services.estimator", rig, endpoint, "--alignment", alignment,
                                                 "--max-wait-ms", str(MAX_WAIT_MS)), name="estimator")
             ctl = manager.python(*service_args("services.controller", rig, endpoint,
                                                 "--stale-after-ms", str(STALE_AFTER_MS)), name="controller")
@@ -198,8 +210,8 @@ def pipeline(tmp_path_factory: pytest.TempPathFactory) -> Iterator[PipelineRun]:
             logs = {p.args[2]: p.output() for p in (est, ctl, pub, cam)}
             codes = stop_all([pub, ctl, est])
             assert set(codes.values()) == {0}, (codes, logs)
-            yield PipelineRun(recorder.on(keys.FRAME), recorder.on(keys.WRENCH), recorder.on(keys.SLIP),
-                              recorder.on(keys.CURRENT_CMD), logs)
+            return PipelineRun(recorder.on(keys.FRAME), recorder.on(keys.WRENCH), recorder.on(keys.SLIP),
+                               recorder.on(keys.CURRENT_CMD), logs)
         finally:
             # On success every process was stopped above (and had to exit 0); on a
             # failure there, what is left is killed here and the failure reported.
@@ -223,8 +235,13 @@ def truth_of(slip: SlipEstimate) -> float:
 
 # ---------------------------------------------------------------------------- acceptance
 
+BOTH_ALIGNMENTS = pytest.mark.parametrize("run", ["pipeline", "pipeline_extrapolated"],
+                                          ids=["interpolate", "extrapolate"])
 
-def test_every_frame_yields_an_estimate(pipeline: PipelineRun) -> None:
+
+@BOTH_ALIGNMENTS
+def test_every_frame_yields_an_estimate(run: str, request: pytest.FixtureRequest) -> None:
+    pipeline: PipelineRun = request.getfixturevalue(run)
     frames = [decode(s.payload, Frame) for s in pipeline.frames]
     slips = [decode(s.payload, SlipEstimate) for s in pipeline.slips]
     answered = {s.frame_seq for s in slips}
@@ -237,15 +254,20 @@ def test_every_frame_yields_an_estimate(pipeline: PipelineRun) -> None:
     assert len(invalid) <= 0.01 * len(loaded), invalid
 
 
-def test_phi_matches_the_rendered_truth(pipeline: PipelineRun) -> None:
+@BOTH_ALIGNMENTS
+def test_phi_matches_the_rendered_truth(run: str, request: pytest.FixtureRequest) -> None:
+    pipeline: PipelineRun = request.getfixturevalue(run)
     slips = [decode(s.payload, SlipEstimate) for s in pipeline.slips]
     loaded = [s for s in slips if truth_of(s) >= 0.2 and s.valid]
     err = np.array([abs(s.phi - truth_of(s)) for s in loaded])
     assert np.median(err) < 0.02, np.median(err)
-    assert err.max() < 0.05, [(s.frame_seq, s.phi, truth_of(s)) for s in loaded if abs(s.phi - truth_of(s)) >= 0.05]
+    assert err.max() < 0.05, [(s.frame_seq, s.phi, truth_of(s), s.wrench_skew_ns, s.tangential_force_n,
+                               case.load_n(s.frame_seq / case.FPS)) for s in loaded if abs(s.phi - truth_of(s)) >= 0.05]
 
 
-def test_current_follows_the_load(pipeline: PipelineRun) -> None:
+@BOTH_ALIGNMENTS
+def test_current_follows_the_load(run: str, request: pytest.FixtureRequest) -> None:
+    pipeline: PipelineRun = request.getfixturevalue(run)
     slips = [decode(s.payload, SlipEstimate) for s in pipeline.slips]
     by_cause = {c.cause_stamp_ns: c.current_a for c in (decode(s.payload, CurrentCommand) for s in pipeline.commands)}
     t_s = [s.frame_seq / case.FPS - case.T_NEUTRAL_S for s in slips]
@@ -330,9 +352,10 @@ def test_replay_helper_sees_a_changed_input(pipeline: PipelineRun) -> None:
 
 def test_a_queued_wrench_is_not_overtaken_by_the_timeout() -> None:
     """The timeout path that made the processes differ from the replay: a due timer runs
-    before queued messages, so the estimator's tick could time out a frame whose wrench
-    was already waiting. Modelled on the in-process bus: the wrench is delivered at the
-    very instant of the tick that passes the deadline, queued before the tick runs."""
+    before queued messages, so the estimator's deadline timer could time out a frame
+    whose wrench was already waiting. Modelled on the in-process bus: the wrench is
+    delivered at the very instant of the frame's deadline timer, which was scheduled
+    long before the wrench was sent."""
     ms = 1_000_000
     with InProcessBus(latency_ns=ms, status_period_s=None) as bus:
         s = bus.now_ns
@@ -348,11 +371,10 @@ def test_a_queued_wrench_is_not_overtaken_by_the_timeout() -> None:
         probe.publish(keys.WRENCH, wrench(s))
         probe.publish(keys.FRAME, Frame.from_image(case.render_frame(0), s + 1))  # the template
         probe.publish(keys.FRAME, Frame.from_image(case.render_frame(1), s + 2))
-        # the frames are handled at s + 1 ms: deadline s + 21 ms; ticks every 5 ms from s, so
-        # the tick at s + 25 ms is the first past it. The wrench reaching the frames'
-        # stamps is published at s + 24 ms and so delivered at s + 25 ms, queued behind
-        # the tick, which was scheduled at s + 20 ms.
-        bus.run_until(s + 24 * ms)
+        # the frames are handled at s + 1 ms: their deadline timers fire at s + 21 ms. The
+        # wrench reaching the frames' stamps is published at s + 20 ms and so delivered at
+        # s + 21 ms, the timers' instant.
+        bus.run_until(s + 20 * ms)
         assert out == []  # both frames (the first is also the template) wait for the wrench
         probe.publish(keys.WRENCH, wrench(s + 3))
         bus.run_until(s + 40 * ms)
