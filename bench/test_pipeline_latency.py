@@ -1,19 +1,30 @@
-"""Latency of the pipeline: a frame's stamp to the CurrentCommand it caused, received.
+"""Latency of the pipeline: a frame's stamp to the CurrentCommand it caused.
 
 Processes on loopback zenoh (a router in this process): a frame publisher (this file,
 ``frames``: the rendered sequence's ten neutral frames, then one loaded image again and
 again, each stamped with the clock just before it is published), the wrench publisher
 of the pipeline tests at 500 Hz or 1 kHz (the constant load of that image), the
-estimator and the controller with default settings. A subscriber in this process notes
-the receive time of each CurrentCommand minus its ``cause_stamp_ns`` (frame-caused
-commands only; the template frames and a warm-up are left out).
+estimator and the controller. The controller runs under ``publish_probe.py``, which
+notes when each CurrentCommand was put; a subscriber in this process notes when it
+arrived (one more hop of a small message). Each minus the command's
+``cause_stamp_ns`` is a latency (frame-caused commands only; the template frames and a
+warm-up are left out).
+
+Two configurations of the estimator and the controller (CONFIGS):
+
+- ``default``: no flags. The estimator waits for the wrench sample after the frame's
+  stamp (``--alignment interpolate``), so the wrench period bounds part of the
+  latency (about half a period on average): hence 500 Hz and 1 kHz.
+- ``tuned``: the estimator extends the line of the recent samples instead of
+  waiting (``--alignment extrapolate``), and both hold a CPU latency request and run their
+  service thread under SCHED_FIFO (common.tuning). Needs root; skipped (and said so)
+  without it.
 
 In the same run, a bare zenoh publisher process (this file, ``bare``) puts 76,800-byte
 payloads (the frame's bytes, send time in the first 8) at the same rate to a bare
-subscriber here: the floor a frame costs to move at all. Prints p50 and p99 of both
-and their ratio, at 30 and 200 fps. The estimator waits for the wrench sample after
-the frame's stamp, so the wrench period bounds part of the latency (about half a
-period on average): hence 500 Hz and 1 kHz.
+subscriber here: the floor a frame costs to move at all; for ``tuned`` with this
+process holding the same CPU latency request. Prints p50 and p99 of each, and the
+ratio of the published latency to the bare one, at 30 and 200 fps.
 
 Run: ``make bench`` or ``.venv/bin/python -m pytest -s -m bench bench/test_pipeline_latency.py``.
 """
@@ -21,12 +32,15 @@ Run: ``make bench`` or ``.venv/bin/python -m pytest -s -m bench bench/test_pipel
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import signal
 import struct
 import sys
 import threading
 import time
 import uuid
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +50,7 @@ import zenoh
 from common import keys
 from common.messages import CurrentCommand, Frame, SlipEstimate, decode, encode
 from common.transport import add_common_args, zenoh_config, zenoh_config_from_args
+from common.tuning import CPU_DMA_LATENCY, CpuLatencyRequest
 from tests.conftest import ProcessManager, find_free_port, loopback_config, wait_until
 from tests.services.pipeline import case
 
@@ -43,6 +58,12 @@ FRAME_BYTES = 320 * 240
 LOADED_K = case.NEUTRAL_FRAMES + 30  # one second into the ramp: phi 0.35
 DURATION_S = {30.0: 10.0, 200.0: 4.0}
 WARMUP_FRAMES = case.NEUTRAL_FRAMES + 20
+PROBE = Path(__file__).with_name("publish_probe.py")
+TUNING = ["--cpu-dma-latency-us", "0", "--rt-priority", "10"]
+CONFIGS = {  # name -> (estimator flags, controller flags)
+    "default": ([], []),
+    "tuned": (["--alignment", "extrapolate", *TUNING], TUNING),
+}
 
 
 # ---------------------------------------------------------------------------- publishers
@@ -141,11 +162,15 @@ def _bare(manager: ProcessManager, endpoint: str, fps: float) -> list[int]:
     return latencies
 
 
-def _pipeline(
-    manager: ProcessManager, endpoint: str, fps: float, wrench_hz: float
-) -> tuple[list[int], list[int], int]:
-    """Latencies of the frame-caused commands and of the estimates, and the number of
-    frames sent."""
+@dataclass
+class _Run:
+    received: list[int]  # frame stamp -> frame-caused CurrentCommand received here, ns
+    published: list[int]  # ... -> that command's publication by the controller, ns
+    estimates: list[int]  # frame stamp -> SlipEstimate received here, ns
+    sent: int  # frames sent
+
+
+def _pipeline(manager: ProcessManager, endpoint: str, fps: float, wrench_hz: float, config: str, tmp: Path) -> _Run:
     rig = f"b{uuid.uuid4().hex[:10]}"
     count = int(DURATION_S[fps] * fps)
     lock = threading.Lock()
@@ -175,11 +200,14 @@ def _pipeline(
         return got
 
     common = ["--rig", rig, "--connect", endpoint, "--log-level", "WARNING"]
+    published_log = tmp / f"published-{rig}.txt"
     with zenoh.open(loopback_config(connect=[endpoint])) as session:
         subs = [session.declare_subscriber(keys.full_key(rig, keys.SLIP), on_slip),
                 session.declare_subscriber(keys.full_key(rig, keys.CURRENT_CMD), on_cmd)]
-        procs = [manager.python("-m", "services.estimator", *common, name="estimator"),
-                 manager.python("-m", "services.controller", *common, name="controller"),
+        estimator_flags, controller_flags = CONFIGS[config]
+        procs = [manager.python("-m", "services.estimator", *common, *estimator_flags, name="estimator"),
+                 manager.python(str(PROBE), str(published_log), keys.CURRENT_CMD, "-m", "services.controller",
+                                *common, *controller_flags, name="controller"),
                  manager.python("-m", "tests.services.pipeline.wrench_publisher", *common,
                                 "--rate-hz", str(wrench_hz), "--constant-scene-s", str(LOADED_K / case.FPS),
                                 name="wrench")]
@@ -194,39 +222,58 @@ def _pipeline(
         for s in subs:
             s.undeclare()
     with lock:
-        latencies = [recv - cause for recv, cause in commands
-                     if slip_stamps.get(cause, -1) >= WARMUP_FRAMES]
-    return latencies, slip_latency, count
+        received = [recv - cause for recv, cause in commands if slip_stamps.get(cause, -1) >= WARMUP_FRAMES]
+    published = []
+    for line in published_log.read_text().splitlines():
+        t_ns, payload = line.split()
+        cause = decode(bytes.fromhex(payload), CurrentCommand).cause_stamp_ns
+        if slip_stamps.get(cause, -1) >= WARMUP_FRAMES:
+            published.append(int(t_ns) - cause)
+    return _Run(received, published, slip_latency, count)
+
+
+def _tuning_allowed() -> bool:
+    return os.geteuid() == 0 and os.access(CPU_DMA_LATENCY, os.W_OK)
 
 
 @pytest.mark.bench
 def test_frame_to_command_latency(tmp_path: Path) -> None:
     manager = ProcessManager(tmp_path)
     endpoint = f"tcp/127.0.0.1:{find_free_port()}"
+    configs = [c for c in CONFIGS if c == "default" or _tuning_allowed()]
     rows = []
     try:
         with zenoh.open(loopback_config(listen=[endpoint], mode="router")):
-            for fps in (30.0, 200.0):
-                bare = _bare(manager, endpoint, fps)
-                for wrench_hz in (500.0, 1000.0):
-                    lat, slip_lat, sent = _pipeline(manager, endpoint, fps, wrench_hz)
-                    rows.append((fps, wrench_hz, bare, lat, slip_lat, sent))
+            for config in configs:
+                for fps in (30.0, 200.0):
+                    with contextlib.ExitStack() as tuning:
+                        if config == "tuned":
+                            tuning.enter_context(CpuLatencyRequest(0))  # the bare floor, tuned alike
+                        bare = _bare(manager, endpoint, fps)
+                    for wrench_hz in (500.0, 1000.0):
+                        run = _pipeline(manager, endpoint, fps, wrench_hz, config, tmp_path)
+                        rows.append((config, fps, wrench_hz, bare, run))
     finally:
         for p in manager.started:
             p.kill()
     print()
-    print("frame stamp -> CurrentCommand received (estimator + controller processes, loopback zenoh)")
-    print("vs bare zenoh 76,800 B publisher -> subscriber, same rate, same run")
-    print("(estimate: frame stamp -> SlipEstimate received, the estimator's share)")
-    for fps, wrench_hz, bare, lat, slip_lat, sent in rows:
-        assert len(lat) > 0.5 * (sent - WARMUP_FRAMES), (fps, wrench_hz, len(lat), sent)
+    print("frame stamp -> CurrentCommand published by the controller / received here (estimator +")
+    print("controller processes, loopback zenoh), vs bare zenoh 76,800 B publisher -> subscriber, same")
+    print("rate, same run, same tuning; estimate: frame stamp -> SlipEstimate received here")
+    for config in CONFIGS:
+        if config not in configs:
+            print(f"  {config}: skipped, needs root (a CPU latency request and SCHED_FIFO)")
+    for config, fps, wrench_hz, bare, run in rows:
+        assert len(run.received) > 0.5 * (run.sent - WARMUP_FRAMES), (config, fps, wrench_hz, run)
+        assert len(run.published) >= len(run.received), (len(run.published), len(run.received))
         b50, b99 = _p50_p99_ms(bare)
-        p50, p99 = _p50_p99_ms(lat)
-        e50, e99 = _p50_p99_ms(slip_lat)
-        print(f"  {fps:5.0f} fps, wrench {wrench_hz:6.0f} Hz: command n={len(lat)} p50 {p50:.3f} ms"
-              f" p99 {p99:.3f} ms | estimate p50 {e50:.3f} ms p99 {e99:.3f} ms"
-              f" | bare n={len(bare)} p50 {b50:.3f} ms p99 {b99:.3f} ms"
-              f" | command/bare p50 {p50 / b50:.1f}x p99 {p99 / b99:.1f}x")
+        u50, u99 = _p50_p99_ms(run.published)
+        r50, r99 = _p50_p99_ms(run.received)
+        e50, e99 = _p50_p99_ms(run.estimates)
+        print(f"  {config:7s} {fps:3.0f} fps, wrench {wrench_hz:4.0f} Hz (n={len(run.published)}): published "
+              f"p50 {u50:.2f} p99 {u99:.2f} ms | received p50 {r50:.2f} p99 {r99:.2f} ms | estimate p50 "
+              f"{e50:.2f} p99 {e99:.2f} ms | bare p50 {b50:.2f} p99 {b99:.2f} ms | published/bare p50 "
+              f"{u50 / b50:.1f}x p99 {u99 / b99:.1f}x")
 
 
 if __name__ == "__main__":

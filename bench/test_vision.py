@@ -10,7 +10,9 @@ the figures are for one core. Run: ``.venv/bin/python -m pytest -s -m bench benc
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 import time
 
 import cv2
@@ -20,6 +22,7 @@ import pytest
 from common.estimation import estimate_slip
 from common.physics import Finger
 from common.render import render_contact
+from common.tuning import CPU_DMA_LATENCY, CpuLatencyRequest
 from common.vision import Template, analyze_contact
 
 FRAMES = 1500
@@ -91,3 +94,46 @@ def test_analysis_speed(size: tuple[int, int, float], method: str) -> None:
         f"{np.median(ana):.3f} ms, p99 {np.percentile(ana, 99):.3f} ms ({len(tot)} frames)"
     )
     assert len(tot) == FRAMES and valid > 0
+
+
+IDLE_S = 1 / 30  # a 30 fps camera's frame period
+IDLE_FRAMES = 200
+
+
+def _after_idle_ms(frames: list[np.ndarray], method: str, latency_us: int | None) -> np.ndarray:
+    """Analysis + estimation of one frame after IDLE_S of sleep, as a service sees it
+    at 30 fps; with ``latency_us`` a CPU latency request is held meanwhile."""
+    out = []
+    with contextlib.ExitStack() as stack:
+        if latency_us is not None:
+            stack.enter_context(CpuLatencyRequest(latency_us))
+        for i in range(IDLE_FRAMES + 10):
+            time.sleep(IDLE_S)
+            t0 = time.perf_counter_ns()
+            m = analyze_contact(frames[i % POOL], method=method)  # type: ignore[arg-type]
+            estimate_slip(0.0, 0.0, m.contact_radius_px / PIXELS_PER_M, 1.0, FINGER)
+            out.append(time.perf_counter_ns() - t0)
+    return np.asarray(out[10:]) / 1e6
+
+
+@pytest.mark.bench
+@pytest.mark.skipif(not os.access(CPU_DMA_LATENCY, os.W_OK), reason=f"{CPU_DMA_LATENCY} not writable (needs root)")
+def test_analysis_after_idle_with_and_without_a_cpu_latency_request() -> None:
+    """A CPU woken from a deep idle state runs the analysis with cold caches: the
+    figures behind common.tuning's --cpu-dma-latency-us."""
+    frames = _pool(320, 240, 45.0)
+    print()
+    for method in ("subpixel", "binary"):
+        hot = []
+        for i in range(IDLE_FRAMES):
+            t0 = time.perf_counter_ns()
+            analyze_contact(frames[i % POOL], method=method)  # type: ignore[arg-type]
+            hot.append(time.perf_counter_ns() - t0)
+        idle = _after_idle_ms(frames, method, None)
+        held = _after_idle_ms(frames, method, 0)
+        hot_ms = np.asarray(hot[10:]) / 1e6
+        print(f"320x240 {method:8s} after {IDLE_S * 1e3:.0f} ms idle: median {np.median(idle):.3f} ms, p99 "
+              f"{np.percentile(idle, 99):.3f} ms | with --cpu-dma-latency-us 0: median {np.median(held):.3f} ms, "
+              f"p99 {np.percentile(held, 99):.3f} ms | back to back (analysis alone): median "
+              f"{np.median(hot_ms):.3f} ms ({IDLE_FRAMES} frames each)")
+        assert len(idle) == len(held) == IDLE_FRAMES

@@ -5,10 +5,11 @@ Two opt-in settings, both off by default and both Linux's standard means:
 - ``--cpu-dma-latency-us N``: while the service runs, hold a PM QoS request on
   ``/dev/cpu_dma_latency`` that keeps every CPU out of idle states whose exit
   latency is above N µs (0: the CPUs poll when idle). A CPU woken from a deep idle
-  state starts with cold caches: on the 2-core VM of docs/running.md one frame's
-  contact analysis took 0.88 ms right after 33 ms of idling and 0.51 ms with the
-  request held (0.36 ms back to back). The request is system-wide and costs power:
-  an idle CPU spins. The kernel drops it when the process exits, however it exits.
+  state starts with cold caches: the contact analysis of a frame after a 30 fps
+  frame period of idling takes 2 to 3 times as long as back to back, and about a
+  third less with the request held (``bench/test_vision.py -k idle``; figures in
+  docs/running.md). The request is system-wide and costs power: an idle CPU
+  spins. The kernel drops it when the process exits, however it exits.
 - ``--rt-priority N``: run the service thread under SCHED_FIFO at priority N
   (1..99), so that ordinary processes cannot preempt it; zenoh's own threads keep
   their policy.
