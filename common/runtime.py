@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import faulthandler
 import heapq
 import itertools
 import logging
@@ -565,6 +566,17 @@ def _service_name(service: object, name: str | None) -> str:
     return (cls[: -len("Service")] if cls.endswith("Service") and cls != "Service" else cls).lower()
 
 
+STACK_DUMP_SIGNAL = signal.SIGUSR2
+
+
+def enable_stack_dumps() -> None:
+    """From now on ``kill -USR2 PID`` writes the Python stack of every thread to
+    stderr (a service's log), even when the interpreter is stuck: how a process
+    that does not stop is diagnosed (``slipgrip up`` and the tests send it before
+    they escalate). Safe to call more than once."""
+    faulthandler.register(STACK_DUMP_SIGNAL, all_threads=True)
+
+
 def run_service(service: Service, args: argparse.Namespace, name: str | None = None) -> int:
     """Run ``service`` in this process from the flags of ``add_common_args``; the exit code.
 
@@ -583,6 +595,7 @@ def run_service(service: Service, args: argparse.Namespace, name: str | None = N
             format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         )
     service_name = _service_name(service, name)
+    enable_stack_dumps()
     try:
         rt = ZenohRuntime(service_name, getattr(args, "rig", keys.DEFAULT_RIG), zenoh_config_from_args(args))
     except (ConfigError, ValueError) as err:
@@ -686,5 +699,6 @@ __all__ = [
     "Timer",
     "ZenohRuntime",
     "run_service",
+    "enable_stack_dumps",
     "query",
 ]

@@ -44,6 +44,7 @@ import zenoh
 from common import keys
 from common.canbus import LoopbackCanServer
 from common.errors import SlipgripError
+from common.runtime import STACK_DUMP_SIGNAL, enable_stack_dumps
 from common.transport import zenoh_config
 
 log = logging.getLogger(__name__)
@@ -455,7 +456,8 @@ class ProcessGroup:
 
     def stop_all(self, timeout_s: float = 5.0) -> dict[str, int | None]:
         """Stop everything, in reverse start order: each process gets SIGINT and
-        ``timeout_s`` s to exit, then SIGTERM and ``timeout_s`` s, then SIGKILL (each
+        ``timeout_s`` s to exit, then SIGUSR2 (a slipgrip program writes its threads'
+        stacks to its log) and SIGTERM and ``timeout_s`` s, then SIGKILL (each
         escalation logged); a CAN bus is stopped when its turn comes. Closes the
         session first. Returns ``{name: exit code}`` of the processes (negative: the
         signal that ended it; None only if it could not be reaped). Idempotent."""
@@ -487,9 +489,14 @@ class ProcessGroup:
         if proc.poll() is not None:
             return proc.returncode
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
-            if sig != signal.SIGINT:
-                log.warning("%s (pid %s) still running %s s after the last signal: %s",
-                            entry.name, proc.pid, timeout_s, sig.name)
+            if sig == signal.SIGTERM:  # it did not stop: where is it stuck?
+                with contextlib.suppress(ProcessLookupError):
+                    proc.send_signal(STACK_DUMP_SIGNAL)
+                log.warning("%s (pid %s) still running %s s after SIGINT: its threads' stacks are "
+                            "in %s; sending SIGTERM", entry.name, proc.pid, timeout_s, entry.log_path)
+            elif sig == signal.SIGKILL:
+                log.warning("%s (pid %s) still running %s s after SIGTERM: SIGKILL",
+                            entry.name, proc.pid, timeout_s)
             with contextlib.suppress(ProcessLookupError):
                 proc.send_signal(sig)
             try:
@@ -966,6 +973,7 @@ def main(argv: list[str] | None = None) -> int:
             raise KeyboardInterrupt
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    enable_stack_dumps()
     log_dir = args.log_dir or Path(tempfile.mkdtemp(prefix="slipgrip-up-"))
     failed = False
     codes: dict[str, int | None] = {}

@@ -8,6 +8,7 @@ at teardown. Helpers importable by tests: ``find_free_port``, ``wait_until``,
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -22,6 +23,7 @@ from typing import TypeVar
 import pytest
 import zenoh
 
+from common.runtime import STACK_DUMP_SIGNAL
 from common.transport import zenoh_config
 
 REPO = Path(__file__).resolve().parents[1]
@@ -159,12 +161,16 @@ class ServiceProcess:
 
     def stop(self, sig: int = signal.SIGINT, timeout_s: float = 5.0) -> int:
         """Send ``sig`` and wait for the exit; its return code. If it does not exit in
-        ``timeout_s``, kill it and raise AssertionError."""
+        ``timeout_s``, ask it for its threads' stacks (a slipgrip program writes them
+        to its log on SIGUSR2), kill it and raise AssertionError with its log."""
         if self.alive:
             self.popen.send_signal(sig)
         try:
             return self.wait(timeout_s)
         except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                self.popen.send_signal(STACK_DUMP_SIGNAL)
+            time.sleep(1.0)  # the dump is written by a C handler, at once; give it a moment
             self.kill()
             raise AssertionError(f"{self.args} did not exit within {timeout_s} s of {sig!r}:\n{self.output()}") from None
 

@@ -22,7 +22,7 @@ from typing import Any
 from common import keys
 from common.config import add_rig_args, rig_settings
 from common.errors import ConfigError
-from common.runtime import ZenohRuntime
+from common.runtime import ZenohRuntime, enable_stack_dumps
 from common.transport import add_common_args, zenoh_config_from_args
 from services.recorder.mcapio import DEFAULT_CHUNK_SIZE_BYTES, RecordingError
 from services.recorder.recorder import SERVICE, Recorder, RecorderConfig
@@ -148,6 +148,7 @@ def run(recorder: Recorder, rig: str, zconf: Any, *, duration_s: float | None = 
             os._exit(1)  # the clean stop is stuck
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    enable_stack_dumps()
     code = 0
     try:
         try:

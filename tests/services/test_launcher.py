@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from common.messages import Status, decode
+from common.runtime import enable_stack_dumps
 from services import launcher
 from services.launcher import (
     ComposeError,
@@ -128,7 +129,9 @@ def test_a_process_ignoring_sigint_is_terminated(tmp_path: Path, rig_name: str) 
         group.start("stubborn", SELF_MODULE, ["--stubborn"], zenoh=False)
         group.wait_log("stubborn", "ignoring SIGINT", timeout_s=30)
         codes = group.stop_all(timeout_s=0.5)
+        log_text = group.log_path("stubborn").read_text()
     assert codes == {"stubborn": -signal.SIGTERM}
+    assert "in _stubborn" in log_text, log_text  # its stack, dumped before the SIGTERM
 
 
 def test_temporary_log_dir_is_removed_on_close(rig_name: str) -> None:
@@ -404,6 +407,7 @@ def test_up_reports_a_service_that_cannot_start(
 
 def _stubborn() -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    enable_stack_dumps()  # as every slipgrip program does
     print("ignoring SIGINT", flush=True)
     while True:
         time.sleep(1.0)

@@ -18,6 +18,7 @@ import pytest
 import zenoh
 
 from common import keys
+from common.runtime import STACK_DUMP_SIGNAL
 from tests.conftest import ProcessManager, wait_until
 from tests.services.pipeline import case
 from tests.services.pipeline.test_processes import AliveWatcher, service_args
@@ -68,3 +69,19 @@ def test_each_service_exits_0_on_the_signal(
     assert codes == dict.fromkeys(procs, 0), {n: procs[n].output()[-2000:] for n in procs}
     for name, proc in procs.items():
         assert "Traceback" not in proc.output(), (name, proc.output())
+
+
+def test_sigusr2_writes_every_threads_stack_to_the_log_and_the_service_runs_on(
+    processes: ProcessManager, zenoh_router: str, open_session: Callable[..., zenoh.Session], rig_name: str,
+) -> None:
+    """How a service that does not stop is diagnosed (slipgrip up and the tests send it)."""
+    watcher = AliveWatcher(open_session(connect=[zenoh_router]), rig_name)
+    proc = processes.python(*service_args("services.controller", rig_name, zenoh_router), name="controller")
+    watcher.wait(["controller"], [proc])
+    proc.popen.send_signal(STACK_DUMP_SIGNAL)
+    wait_until(lambda: "Current thread" in proc.output() or "Thread 0x" in proc.output(), 5.0,
+               what="the stack dump in the log")
+    out = proc.output()
+    assert "in run" in out and "common/runtime.py" in out, out  # the service thread, in its loop
+    assert proc.alive
+    assert proc.stop(signal.SIGINT) == 0, proc.output()
