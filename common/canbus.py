@@ -34,6 +34,7 @@ from typing import IO, Any
 
 import can
 
+from common.children import die_with_parent
 from common.errors import ConfigError, DeviceError
 
 log = logging.getLogger(__name__)
@@ -302,12 +303,14 @@ class LoopbackCanServer:
             error = self._try_start(port)
             if error is None:
                 self.port = port
-                log.info("loopback CAN server on ws://127.0.0.1:%s/ (pid %s)", port, self._pid())
+                log.info("loopback CAN server on ws://127.0.0.1:%s/ (pid %s)", port, self.pid)
                 return self
             last_error = error
         raise DeviceError(f"loopback CAN server (python -m can_remote) did not start: {last_error}")
 
-    def _pid(self) -> int | None:
+    @property
+    def pid(self) -> int | None:
+        """The server process's pid while it runs (None before ``start()``)."""
         return self._proc.pid if self._proc is not None else None
 
     def _try_start(self, port: int) -> str | None:
@@ -333,8 +336,10 @@ class LoopbackCanServer:
             stderr=subprocess.STDOUT,
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
             # its own session: a Ctrl-C or a signal to the caller's process group must
-            # not take the bus away before the services on it have stopped; stop() ends it
+            # not take the bus away before the services on it have stopped; stop() ends it,
+            # and the caller's death, however it dies
             start_new_session=True,
+            preexec_fn=die_with_parent(),
         )
         deadline = time.monotonic() + self._start_timeout_s
         while time.monotonic() < deadline:

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import ctypes
 import logging
 import os
 import shutil
@@ -43,6 +42,7 @@ import zenoh
 
 from common import keys
 from common.canbus import LoopbackCanServer
+from common.children import die_with_parent
 from common.errors import SlipgripError
 from common.runtime import STACK_DUMP_SIGNAL, enable_stack_dumps
 from common.transport import zenoh_config
@@ -55,7 +55,6 @@ LOG_TAIL_BYTES = 2000
 ROUTER_START_TIMEOUT_S = 15.0
 ROUTER_ATTEMPTS = 3
 POLL_S = 0.05  # poll interval of the conditions waited on (never a wait for the other side)
-_PR_SET_PDEATHSIG = 1
 
 
 class ServiceStartError(SlipgripError, RuntimeError):
@@ -112,26 +111,6 @@ def _listens_on(pid: int, port: int) -> bool:
             if os.readlink(f"/proc/{pid}/fd/{fd}") in inodes:
                 return True
     return False
-
-
-def _find_prctl() -> Callable[..., int] | None:
-    try:
-        prctl: Callable[..., int] = ctypes.CDLL(None, use_errno=True).prctl
-    except (OSError, AttributeError):  # not Linux
-        return None
-    return prctl
-
-
-# Looked up here, in the parent: the child of a threaded process (zenoh's threads)
-# must not load libraries between fork and exec.
-_PRCTL = _find_prctl()
-
-
-def _die_with_parent() -> None:
-    """In the child, before exec: SIGTERM when the parent thread dies (Linux only), so a
-    launcher killed with SIGKILL leaves no service behind."""
-    if _PRCTL is not None:
-        _PRCTL(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
 
 
 def log_tail(path: Path | None, n_bytes: int = LOG_TAIL_BYTES) -> str:
@@ -302,7 +281,6 @@ class ProcessGroup:
         )
         full_env["PYTHONUNBUFFERED"] = "1"
         full_env.update(env or {})
-        in_main_thread = threading.current_thread() is threading.main_thread()
         with open(log_path, "wb") as log_file:
             proc = subprocess.Popen(
                 [sys.executable, "-m", module, *argv],
@@ -313,8 +291,7 @@ class ProcessGroup:
                 # Its own session: a Ctrl-C at the terminal reaches the launcher only,
                 # which stops the services in order.
                 start_new_session=True,
-                # PDEATHSIG follows the parent *thread*: only safe from the main thread.
-                preexec_fn=_die_with_parent if in_main_thread and _PRCTL is not None else None,
+                preexec_fn=die_with_parent(),  # SIGTERM if the launcher dies, even by SIGKILL
             )
         self._entries.append(_Entry(name, proc=proc, log_path=log_path))
         return proc

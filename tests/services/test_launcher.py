@@ -169,18 +169,19 @@ def test_services_die_with_a_launcher_killed_by_sigkill(
         "import sys, time\n"
         "from services.launcher import ProcessGroup\n"
         f"group = ProcessGroup(rig={rig_name!r}, log_dir={str(tmp_path / 'logs')!r})\n"
+        "bus = group.can_server('bus')\n"
         "group.start('controller', 'services.controller', [])\n"
         "group.wait_alive(['controller'], 30)\n"
-        "print('pids', group.process('router').pid, group.process('controller').pid, flush=True)\n"
+        "print('pids', group.process('router').pid, group.process('controller').pid, bus.pid, flush=True)\n"
         "time.sleep(600)\n"
     )
     launcher_proc = processes.python("-c", script, name="launcher")
     launcher_proc.wait_for_output("pids ", timeout_s=60)
-    pids = [int(p) for p in launcher_proc.output().split("pids ")[1].split()[:2]]
+    pids = [int(p) for p in launcher_proc.output().split("pids ")[1].split()[:3]]
     launcher_proc.kill()  # SIGKILL: no stop_all; PR_SET_PDEATHSIG must end them
     try:
         wait_until(lambda: all(_gone_or_zombie(pid) for pid in pids), timeout_s=15,
-                   what="router and controller to exit after their launcher was killed")
+                   what="router, CAN bus and controller to exit after their launcher was killed")
     finally:
         for pid in pids:  # a failed test must not leave them behind
             if not _gone_or_zombie(pid):
