@@ -260,6 +260,7 @@ def test_phi_matches_the_rendered_truth(run: str, request: pytest.FixtureRequest
     slips = [decode(s.payload, SlipEstimate) for s in pipeline.slips]
     loaded = [s for s in slips if truth_of(s) >= 0.2 and s.valid]
     err = np.array([abs(s.phi - truth_of(s)) for s in loaded])
+    print(f"{run}: |phi - truth| median {np.median(err):.4f}, max {err.max():.4f} over {len(err)} frames")
     assert np.median(err) < 0.02, np.median(err)
     assert err.max() < 0.05, [(s.frame_seq, s.phi, truth_of(s), s.wrench_skew_ns, s.tangential_force_n,
                                case.load_n(s.frame_seq / case.FPS)) for s in loaded if abs(s.phi - truth_of(s)) >= 0.05]
