@@ -55,6 +55,7 @@ LOG_TAIL_BYTES = 2000
 ROUTER_START_TIMEOUT_S = 15.0
 ROUTER_ATTEMPTS = 3
 POLL_S = 0.05  # poll interval of the conditions waited on (never a wait for the other side)
+STACK_DUMP_WAIT_S = 0.5  # for a process that does not stop to write its stacks, before SIGTERM
 
 
 class ServiceStartError(SlipgripError, RuntimeError):
@@ -469,6 +470,8 @@ class ProcessGroup:
             if sig == signal.SIGTERM:  # it did not stop: where is it stuck?
                 with contextlib.suppress(ProcessLookupError):
                     proc.send_signal(STACK_DUMP_SIGNAL)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    proc.wait(timeout=STACK_DUMP_WAIT_S)  # a SIGTERM would cut the dump short
                 log.warning("%s (pid %s) still running %s s after SIGINT: its threads' stacks are "
                             "in %s; sending SIGTERM", entry.name, proc.pid, timeout_s, entry.log_path)
             elif sig == signal.SIGKILL:
