@@ -171,7 +171,7 @@ def _run(rate_hz: float, seconds: float, log_dir: Path) -> RunResult:
             for name in (f"force-{rate_hz:g}", f"board-{rate_hz:g}"):
                 print(f"--- {name} log:\n{(log_dir / f'{name}.log').read_text()[-3000:]}")
             raise
-        pids = {"can server": server._pid(), "board": board.pid, "force": service.pid}
+        pids = {"can server": server.pid, "board": board.pid, "force": service.pid}
         cpu0 = {k: _cpu_s(p) for k, p in pids.items() if p is not None}
         before = stats()
         t0 = time.monotonic()
