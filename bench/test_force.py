@@ -14,13 +14,12 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,29 +31,14 @@ import zenoh
 
 from common.canbus import LoopbackCanServer
 from common.messages import Wrench, decode
-from common.transport import zenoh_config
+from common.transport import free_loopback_port, zenoh_config
+from tests.conftest import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 SECONDS = float(os.environ.get("FORCE_BENCH_SECONDS", "60"))
 SWEEP_HZ = [float(v) for v in os.environ.get("FORCE_BENCH_SWEEP", "1000,1500,2000").split(",") if v]
 SWEEP_SECONDS = float(os.environ.get("FORCE_BENCH_SWEEP_SECONDS", "5"))
 CLK_TCK = os.sysconf("SC_CLK_TCK")
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-def _wait(cond: Callable[[], Any], timeout_s: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = cond()
-        if value:
-            return value
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 def _cpu_s(pid: int) -> float:
@@ -88,8 +72,8 @@ def _process(args: list[str], log_dir: Path, name: str) -> Iterator[subprocess.P
 @contextmanager
 def _started(log_path: Path, text: str, timeout_s: float = 30.0) -> Iterator[None]:
     """Wait until ``text`` is in the log (the process is up), then go on."""
-    _wait(
-        lambda: log_path.exists() and text in log_path.read_text(errors="replace"), timeout_s, text
+    wait_until(
+        lambda: log_path.exists() and text in log_path.read_text(errors="replace"), timeout_s, what=text
     )
     yield
 
@@ -115,7 +99,7 @@ class RunResult:
 
 def _run(rate_hz: float, seconds: float, log_dir: Path) -> RunResult:
     rig = f"bench{os.getpid()}"
-    port = _free_port()
+    port = free_loopback_port()
     # The subscriber listens and the service connects to it: the link is up before
     # the service publishes anything.
     with (
@@ -166,7 +150,7 @@ def _run(rate_hz: float, seconds: float, log_dir: Path) -> RunResult:
 
         sub = session.declare_subscriber(f"slipgrip/{rig}/force/wrench", on_wrench)
         try:
-            _wait(lambda: (s := stats()) and s["published"] > 100, 60.0, "the service publishing")
+            wait_until(lambda: (s := stats()) and s["published"] > 100, 60.0, what="the service publishing")
         except AssertionError:
             for name in (f"force-{rate_hz:g}", f"board-{rate_hz:g}"):
                 print(f"--- {name} log:\n{(log_dir / f'{name}.log').read_text()[-3000:]}")

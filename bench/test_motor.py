@@ -30,7 +30,7 @@ from common import keys
 from common.canbus import LoopbackCanServer, open_bus
 from common.messages import CurrentCommand, encode
 from common.runtime import ZenohRuntime
-from common.transport import zenoh_config
+from common.transport import free_loopback_port, zenoh_config
 from services.motor.master import Epos4Master, MasterConfig
 from services.motor.service import MotorService, MotorSettings
 from services.motor.simulated import SimulatedDriveConfig, SimulatedEpos4
@@ -126,7 +126,7 @@ def test_timeout_release_latency() -> None:
           f"{period_s * 1e3:.0f} ms; within bound {sum(o <= period_s for o in over)}/{len(over)}")
 
     # End to end: publish on zenoh -> service -> master -> drive.
-    port = _free_port()
+    port = free_loopback_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     rig = f"b{uuid.uuid4().hex[:8]}"
     with zenoh.open(zenoh_config(mode="router", listen=[endpoint])), \
@@ -161,14 +161,6 @@ def test_timeout_release_latency() -> None:
     print(f"release after the last published command (service, --on-timeout release, "
           f"{timeout_s * 1e3:.0f} ms): {_stats_ms(e2e)}; beyond the timeout {_stats_ms(over)}; "
           f"within timeout + one period {sum(o <= period_s for o in over)}/{len(over)}")
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 class _SyncStamps(can.Listener):

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import os
 import signal
 import struct
 import sys
@@ -50,7 +49,7 @@ import zenoh
 from common import keys
 from common.messages import CurrentCommand, Frame, SlipEstimate, decode, encode
 from common.transport import add_common_args, zenoh_config, zenoh_config_from_args
-from common.tuning import CPU_DMA_LATENCY, CpuLatencyRequest
+from common.tuning import CpuLatencyRequest, cpu_latency_request_allowed, rt_priority_allowed
 from tests.conftest import ProcessManager, find_free_port, loopback_config, wait_until
 from tests.services.pipeline import case
 
@@ -232,15 +231,11 @@ def _pipeline(manager: ProcessManager, endpoint: str, fps: float, wrench_hz: flo
     return _Run(received, published, slip_latency, count)
 
 
-def _tuning_allowed() -> bool:
-    return os.geteuid() == 0 and os.access(CPU_DMA_LATENCY, os.W_OK)
-
-
 @pytest.mark.bench
 def test_frame_to_command_latency(tmp_path: Path) -> None:
     manager = ProcessManager(tmp_path)
     endpoint = f"tcp/127.0.0.1:{find_free_port()}"
-    configs = [c for c in CONFIGS if c == "default" or _tuning_allowed()]
+    configs = [c for c in CONFIGS if c == "default" or (cpu_latency_request_allowed() and rt_priority_allowed())]
     rows = []
     try:
         with zenoh.open(loopback_config(listen=[endpoint], mode="router")):

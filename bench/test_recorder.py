@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -27,6 +26,9 @@ import time
 from pathlib import Path
 
 import pytest
+
+from common.transport import free_loopback_port
+from tests.conftest import wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -36,12 +38,6 @@ FRAME = "slipgrip/rig0/camera/frame"
 WRENCH = "slipgrip/rig0/force/wrench"
 MOTOR = "slipgrip/rig0/motor/state"
 RATES_HZ = {FRAME: 200.0, WRENCH: 1000.0, MOTOR: 1000.0}
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _conf(listen: int | None = None, connect: int | None = None):
@@ -134,21 +130,13 @@ def publish_load(port: int, seconds: float, congestion: str = "block") -> dict[s
     return counts
 
 
-def _wait(cond, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.05)
-
-
 @pytest.mark.bench
 def test_recorder_load(tmp_path):
     from services.recorder import mcapio
 
     seconds = float(os.environ.get("SLIPGRIP_BENCH_S", "60"))
     congestion = os.environ.get("SLIPGRIP_BENCH_CONGESTION", "block")
-    port = _free_port()
+    port = free_loopback_port()
     path = tmp_path / "load.mcap"
     rec_log = open(tmp_path / "recorder.log", "wb")  # noqa: SIM115
     recorder = subprocess.Popen(
@@ -163,8 +151,8 @@ def test_recorder_load(tmp_path):
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )
         # CPU accounting starts once the publisher is matched (its first message)
-        _wait(lambda: path.exists() and path.stat().st_size > 10_000 or publisher.poll() is not None,
-              60, "the first chunk")
+        wait_until(lambda: path.exists() and path.stat().st_size > 10_000 or publisher.poll() is not None,
+                   60, what="the first chunk")
         cpu0, (busy0, total0), t0 = _cpu_s(recorder.pid), _machine_busy_s(), time.monotonic()
         out, err = publisher.communicate(timeout=seconds + 120)
         assert publisher.returncode == 0, err
@@ -211,7 +199,7 @@ def test_recorder_sigkill_under_load(tmp_path):
     """Kill the recorder mid-load; print how much recent data the file lacks."""
     from services.recorder import mcapio
 
-    port = _free_port()
+    port = free_loopback_port()
     path = tmp_path / "killed.mcap"
     recorder = subprocess.Popen(
         [sys.executable, "-m", "services.recorder", "-o", str(path),
@@ -223,7 +211,7 @@ def test_recorder_sigkill_under_load(tmp_path):
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     try:
-        _wait(lambda: path.exists() and path.stat().st_size > 10_000, 60, "the first chunk")
+        wait_until(lambda: path.exists() and path.stat().st_size > 10_000, 60, what="the first chunk")
         time.sleep(4.0)  # the load runs: this is the experiment, not a wait for the other side
         kill_ns = time.time_ns()
         recorder.send_signal(signal.SIGKILL)
@@ -277,7 +265,7 @@ def test_replay_timing(tmp_path):
     path = tmp_path / "replay.mcap"
     _make_replay_recording(path, seconds)
     original = [msg.log_time_ns for msg in mcapio.iter_messages(path)]
-    port = _free_port()
+    port = free_loopback_port()
     arrivals: list[int] = []
     lock = threading.Lock()
 

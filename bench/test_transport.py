@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
 import struct
 import subprocess
 import sys
@@ -31,19 +30,13 @@ import zenoh
 from common import keys
 from common.messages import Frame
 from common.runtime import Runtime, ZenohRuntime, run_service
-from common.transport import add_common_args, zenoh_config
+from common.transport import add_common_args, free_loopback_port, zenoh_config
 
 WIDTH, HEIGHT = 320, 240
 RATE_HZ = 100.0
 COUNT = 600
 WARMUP = 100  # first messages dropped: connection set-up, first allocations
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def _percentiles_ms(latencies_ns: list[int]) -> tuple[float, float]:
@@ -127,7 +120,7 @@ def _finish(proc: subprocess.Popen[bytes]) -> None:
 
 def _bench_bare() -> list[int]:
     rig = f"b{uuid.uuid4().hex[:10]}"
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     latencies: list[int] = []
     done = threading.Event()
 
@@ -150,7 +143,7 @@ def _bench_bare() -> list[int]:
 
 def _bench_runtime() -> list[int]:
     rig = f"b{uuid.uuid4().hex[:10]}"
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     latencies: list[int] = []
     with ZenohRuntime("benchsub", rig, zenoh_config(listen=[endpoint]), status_period_s=None) as rt:
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import os
 import time
 
 import cv2
@@ -22,7 +21,7 @@ import pytest
 from common.estimation import estimate_slip
 from common.physics import Finger
 from common.render import render_contact
-from common.tuning import CPU_DMA_LATENCY, CpuLatencyRequest
+from common.tuning import CPU_DMA_LATENCY, CpuLatencyRequest, cpu_latency_request_allowed
 from common.vision import Template, analyze_contact
 
 FRAMES = 1500
@@ -117,7 +116,7 @@ def _after_idle_ms(frames: list[np.ndarray], method: str, latency_us: int | None
 
 
 @pytest.mark.bench
-@pytest.mark.skipif(not os.access(CPU_DMA_LATENCY, os.W_OK), reason=f"{CPU_DMA_LATENCY} not writable (needs root)")
+@pytest.mark.skipif(not cpu_latency_request_allowed(), reason=f"{CPU_DMA_LATENCY} not writable (needs root)")
 def test_analysis_after_idle_with_and_without_a_cpu_latency_request() -> None:
     """A CPU woken from a deep idle state runs the analysis with cold caches: the
     figures behind common.tuning's --cpu-dma-latency-us."""

@@ -22,7 +22,6 @@ import contextlib
 import http.client
 import logging
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -36,6 +35,7 @@ import can
 
 from common.children import die_with_parent
 from common.errors import ConfigError, DeviceError
+from common.transport import free_loopback_port
 
 log = logging.getLogger(__name__)
 
@@ -213,13 +213,6 @@ def open_bus(settings: CanSettings | argparse.Namespace, **kwargs: Any) -> can.B
 # --- the loopback bus ----------------------------------------------------------------
 
 
-def _free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
-
-
 def _is_can_remote_server(port: int) -> bool:
     """Whether a python-can-remote server answers HTTP on 127.0.0.1:port (its
     ``Server`` header names python-can), so a stranger on the port does not count."""
@@ -299,7 +292,7 @@ class LoopbackCanServer:
             raise RuntimeError("LoopbackCanServer already started")
         last_error = ""
         for _ in range(self._attempts if self._requested_port is None else 1):
-            port = self._requested_port or _free_tcp_port()
+            port = self._requested_port or free_loopback_port()
             error = self._try_start(port)
             if error is None:
                 self.port = port

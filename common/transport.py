@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import socket
 from collections.abc import Iterable
 
 import zenoh
@@ -54,6 +55,14 @@ def add_common_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         help="log level (default %(default)s)",
     )
     return parser
+
+
+def free_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (bind to port 0, then
+    release): for a listener started next, which must still handle losing the race."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
 
 
 def _check_endpoints(flag: str, endpoints: Iterable[str]) -> list[str]:

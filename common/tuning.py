@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import resource
 import struct
 from dataclasses import dataclass
 
@@ -103,6 +104,16 @@ class CpuLatencyRequest:
         fd, self._fd = self._fd, None
         if fd is not None:
             os.close(fd)  # the kernel drops the request with the last reference
+
+
+def cpu_latency_request_allowed(device: str = CPU_DMA_LATENCY) -> bool:
+    """Whether this process may make a CPU latency request (write access to ``device``)."""
+    return os.access(device, os.W_OK)
+
+
+def rt_priority_allowed() -> bool:
+    """Whether this process may put a thread under SCHED_FIFO (root, or an rtprio limit)."""
+    return os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_RTPRIO)[0] > 0
 
 
 def current_cpu_latency_us(device: str = CPU_DMA_LATENCY) -> int:

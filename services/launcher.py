@@ -45,7 +45,7 @@ from common.canbus import LoopbackCanServer
 from common.children import die_with_parent
 from common.errors import SlipgripError
 from common.runtime import STACK_DUMP_SIGNAL, enable_stack_dumps
-from common.transport import zenoh_config
+from common.transport import free_loopback_port, zenoh_config
 
 log = logging.getLogger(__name__)
 
@@ -70,13 +70,6 @@ class _Entry:
     proc: subprocess.Popen[bytes] | None = None
     can: LoopbackCanServer | None = None
     log_path: Path | None = None
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
 
 
 def _accepts_tcp(port: int) -> bool:
@@ -227,7 +220,7 @@ class ProcessGroup:
             raise RuntimeError(f"the router runs already on {self._router}")
         errors: list[str] = []
         for _ in range(ROUTER_ATTEMPTS):
-            port = _free_port()
+            port = free_loopback_port()
             endpoint = f"tcp/127.0.0.1:{port}"
             proc = self._spawn(ROUTER, "common.transport", ["--listen", endpoint])
             deadline = time.monotonic() + ROUTER_START_TIMEOUT_S

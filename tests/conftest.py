@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -24,19 +23,13 @@ import pytest
 import zenoh
 
 from common.runtime import STACK_DUMP_SIGNAL
+from common.transport import free_loopback_port as find_free_port
 from common.transport import zenoh_config
 
 REPO = Path(__file__).resolve().parents[1]
 PYTHON = sys.executable
 
 T = TypeVar("T")
-
-
-def find_free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago (bind to port 0, then release)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def wait_until(
@@ -170,7 +163,8 @@ class ServiceProcess:
         except subprocess.TimeoutExpired:
             with contextlib.suppress(ProcessLookupError):
                 self.popen.send_signal(STACK_DUMP_SIGNAL)
-            time.sleep(1.0)  # the dump is written by a C handler, at once; give it a moment
+            with contextlib.suppress(AssertionError):  # a program without the handler just dies
+                wait_until(lambda: "most recent call first" in self.output(), 1.0, 0.05, what="the stack dump")
             self.kill()
             raise AssertionError(f"{self.args} did not exit within {timeout_s} s of {sig!r}:\n{self.output()}") from None
 

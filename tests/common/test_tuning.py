@@ -17,25 +17,18 @@ from common.tuning import (
     CPU_DMA_LATENCY,
     CpuLatencyRequest,
     TuningSettings,
+    cpu_latency_request_allowed,
     current_cpu_latency_us,
+    rt_priority_allowed,
     set_rt_priority,
 )
 from tests.conftest import ProcessManager
 from tests.services.pipeline.test_processes import AliveWatcher, service_args
 
-
-def _pm_qos_usable() -> bool:
-    return os.access(CPU_DMA_LATENCY, os.R_OK | os.W_OK)
-
-
-needs_pm_qos = pytest.mark.skipif(not _pm_qos_usable(), reason=f"{CPU_DMA_LATENCY} not readable and writable here (needs root)")
-
-
-def _fifo_allowed() -> bool:
-    try:
-        return os.sched_get_priority_max(os.SCHED_FIFO) > 0 and (os.geteuid() == 0)
-    except (AttributeError, OSError):
-        return False
+# reading the effective value back needs read access too
+needs_pm_qos = pytest.mark.skipif(not (cpu_latency_request_allowed() and os.access(CPU_DMA_LATENCY, os.R_OK)),
+                                  reason=f"{CPU_DMA_LATENCY} not readable and writable here (needs root)")
+needs_fifo = pytest.mark.skipif(not rt_priority_allowed(), reason="SCHED_FIFO needs root or an rtprio limit here")
 
 
 def test_bad_settings_are_config_errors() -> None:
@@ -62,7 +55,7 @@ def test_a_request_that_cannot_be_made_warns_and_runs_untuned(tmp_path, caplog) 
     assert "running untuned" in caplog.text and "No such file" in caplog.text
 
 
-@pytest.mark.skipif(not _fifo_allowed(), reason="SCHED_FIFO needs root here")
+@needs_fifo
 def test_rt_priority_is_set_on_the_calling_thread_only() -> None:
     seen: dict[str, int] = {}
 
@@ -79,7 +72,7 @@ def test_rt_priority_is_set_on_the_calling_thread_only() -> None:
 
 
 @needs_pm_qos
-@pytest.mark.skipif(not _fifo_allowed(), reason="SCHED_FIFO needs root here")
+@needs_fifo
 def test_a_service_holds_both_while_it_runs(
     processes: ProcessManager, zenoh_router: str, open_session: Callable[..., zenoh.Session], rig_name: str
 ) -> None:
