@@ -147,7 +147,7 @@ def test_recorder_load(tmp_path):
     publisher = None
     try:
         publisher = subprocess.Popen(
-            [sys.executable, str(Path(__file__)), "publish", str(port), str(seconds), congestion],
+            [sys.executable, "-m", "bench.test_recorder", "publish", str(port), str(seconds), congestion],
             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )
         # CPU accounting starts once the publisher is matched (its first message)
@@ -207,7 +207,7 @@ def test_recorder_sigkill_under_load(tmp_path):
         cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )
     publisher = subprocess.Popen(
-        [sys.executable, str(Path(__file__)), "publish", str(port), "8"],
+        [sys.executable, "-m", "bench.test_recorder", "publish", str(port), "8"],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     try:
