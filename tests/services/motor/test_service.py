@@ -155,7 +155,7 @@ def test_estop_quick_stops_and_latches_until_fault_reset(
     assert state.fault == "estop: test button" and not state.enabled
     for _ in range(5):
         peer.command(1.0)
-    time.sleep(0.05)  # a few periods for the ignored commands to arrive
+    wait_until(lambda: service.ignored_commands >= 5, 3.0, what="the five commands, ignored")
     assert drive.target_current_a == 0.0 and service.ignored_commands > 0
     reply = json.loads(query(zenoh_session, FAULT_RESET_KEY, rig=rig_name, timeout_s=5.0))
     assert reply == {"ok": True, "state": "OPERATION_ENABLED"}
