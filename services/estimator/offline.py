@@ -4,9 +4,18 @@ The recorded frames and wrench are fed, in the order and at the times they
 were received (MCAP log time), to the same EstimatorService on the in-process
 runtime, as fast as it goes. Where the recording has live estimates, the run
 starts at the first frame the live estimator answered and re-registers the
-template where the live one did (a run of ``re_registering_template``). With the settings the live estimator had, it
-reproduces the live estimates bit for bit; with others, it shows what a
-changed estimator would have said about a real experiment. The output holds
+template where the live one did (a run of ``re_registering_template``).
+
+Whether a frame's wrench came in time (``--max-wait-ms``) depends on when the
+live estimator received it, which the recording does not hold: it has the
+recorder's receive times, and a stall of one process but not the other puts
+the two on different sides of the deadline. So by default (``--timeouts live``,
+where the recording has live estimates) a frame is a ``wrench_timeout`` or
+``no_wrench`` exactly where the live one was and every other frame waits for
+its sample; ``--timeouts recorded`` decides by the recorder's times instead.
+With the settings the live estimator had, the run reproduces the live estimates
+bit for bit; with others, it shows what a changed estimator would have said
+about a real experiment. The output holds
 the new estimates on ``estimator/slip`` (``--remap`` to put them elsewhere) and
 optionally a CSV.
 """
@@ -32,6 +41,9 @@ from services.recorder.mcapio import RecordingError, RecordingWriter, iter_messa
 
 log = logging.getLogger(__name__)
 
+#: the answers that depend on when the estimator received the wrench
+TIMEOUT_REASONS = ("wrench_timeout", "no_wrench")
+
 CSV_FIELDS = (
     "stamp_ns", "frame_seq", "valid", "reason", "phi", "gamma", "alpha", "contact_radius_m",
     "ex", "ey", "displacement_m", "tangential_force_n", "normal_force_n", "wrench_skew_ns",
@@ -49,6 +61,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--first-frame-seq", type=int, default=None, metavar="SEQ",
                    help="start at this frame (default: the first frame the live estimator answered, "
                         "if the recording has live estimates, so its template is the same; else 0)")
+    p.add_argument("--timeouts", choices=("live", "recorded"), default=None,
+                   help="live: a frame times out where the live estimator's did; recorded: by the "
+                        "recorder's receive times and --max-wait-ms (default: live if the recording "
+                        "has live estimates, else recorded)")
     p.add_argument("--config", default=None, metavar="rig.toml", help="finger and camera settings")
     add_rig_args(p)
     add_estimator_args(p)
@@ -82,6 +98,13 @@ def run_offline(
     if first_seq is None:
         first_seq = live[0].frame_seq if live else 0
     retare_at = _retares(live)
+    mode = getattr(args, "timeouts", None) or ("live" if live else "recorded")
+    if mode == "live" and not live:
+        raise ConfigError(f"{input_path}: --timeouts live needs the live estimates ({keys.SLIP}), "
+                          "and the recording has none")
+    timeouts = (
+        {e.frame_seq: e.reason for e in live if e.reason in TIMEOUT_REASONS} if mode == "live" else None
+    )
     inputs = [(t, k, p) for t, k, p, seq in recorded if not (k == keys.FRAME and seq < first_seq)]
     if not any(k == keys.FRAME for _, k, _ in inputs):
         raise ConfigError(f"{input_path}: no {keys.FRAME} messages{f' for rig {rig}' if rig else ''}")
@@ -90,7 +113,7 @@ def run_offline(
     wall0 = time.monotonic()
     out_key = keys.full_key(rig, args.remap)
     with InProcessBus(start_ns=inputs[0][0] - 1) as bus:
-        bus.add(EstimatorService(settings), rig=rig)
+        bus.add(EstimatorService(settings, timeouts=timeouts), rig=rig)
         probe = bus.runtime("offline-probe", rig=rig)
         probe.subscribe(keys.SLIP, SlipEstimate, estimates.append)
         feeder = bus.runtime("offline-feeder", rig=rig)

@@ -25,6 +25,12 @@ publishes at its capture time is always ahead of the sample after it), at the
 cost of more of the sensor's noise; the estimate then depends on when the
 samples arrived. A camera with a delivery latency above the wrench's gets the
 same interpolated estimates either way.
+
+``timeouts`` (the offline replay only): the frames a live run answered
+``wrench_timeout`` or ``no_wrench``, by frame seq. With it no frame expires by
+the clock: those frames get the live answer and every other waits for its
+sample, since a recording holds the recorder's receive times, not the
+estimator's (see offline.py).
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ import json
 import logging
 import math
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -111,8 +118,9 @@ class EstimatorService:
 
     name = "estimator"
 
-    def __init__(self, settings: EstimatorSettings) -> None:
+    def __init__(self, settings: EstimatorSettings, *, timeouts: Mapping[int, str] | None = None) -> None:
         self.settings = settings
+        self._timeouts = timeouts
         vision = settings.rig.vision
         self._threshold: int | str = "auto" if vision.threshold is None else vision.threshold
         self.buffer = WrenchBuffer(settings.wrench_buffer, int(settings.max_skew_ms * 1e6))
@@ -223,7 +231,7 @@ class EstimatorService:
         pending = _Pending(msg.seq, msg.stamp_ns, deadline, measurement, ecc, shift)
         self._pending.append(pending)
         self._resolve_pending()
-        if self._pending and self._pending[-1] is pending:  # it waits: wake at its deadline
+        if self._pending and self._pending[-1] is pending and self._timeouts is None:  # wake at its deadline
             pending.timeout = self.rt.call_later(self.settings.max_wait_ms * 1e-3, self.on_deadline)
 
     # ------------------------------------------------------------------ output
@@ -238,12 +246,18 @@ class EstimatorService:
         while self._pending:
             p = self._pending[0]
             status, aligned = self.buffer.lookup(p.stamp_ns, extrapolate=self._extrapolate)
-            if status in (Lookup.WAIT, Lookup.EMPTY) and not (expire and now >= p.deadline_ns):
+            live_timeout = None if self._timeouts is None else self._timeouts.get(p.frame_seq)
+            waiting = status in (Lookup.WAIT, Lookup.EMPTY)
+            expired = expire and now >= p.deadline_ns and self._timeouts is None
+            if waiting and live_timeout is None and not expired:
                 return  # frames resolve in order: the rest are newer still
             self._pending.popleft()
             if p.timeout is not None:
                 p.timeout.cancel()
-            if status is Lookup.OK:
+            if live_timeout is not None:
+                self._publish_invalid(p.frame_seq, p.stamp_ns, live_timeout, p.measurement, p.ecc,
+                                      p.dot_shift_px)
+            elif status is Lookup.OK:
                 assert aligned is not None
                 self._publish_estimate(p, aligned)
             elif status is Lookup.TOO_OLD:

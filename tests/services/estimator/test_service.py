@@ -118,3 +118,47 @@ def test_extrapolation_does_not_wait_for_the_sample_after_the_frame():
     assert interp.tangential_force_n == pytest.approx(1.05 * LOAD_N)  # halfway to the next sample
     assert interp.wrench_skew_ns == MS
     assert extra.valid and abs(extra.phi - PHI) < 0.05
+
+
+def _late_wrench(timeouts, late_s):
+    """A template frame, then a loaded frame (seq 1) whose sample after it comes
+    ``late_s`` later; the loaded frame's estimate, given the live ``timeouts``."""
+    out: list[SlipEstimate] = []
+    with InProcessBus(start_ns=T0) as bus:
+        bus.add(EstimatorService(EstimatorSettings(template_frames=1, max_skew_ms=100), timeouts=timeouts))
+        bus.runtime("probe").subscribe(keys.SLIP, SlipEstimate, out.append)
+        feeder = bus.runtime("feeder")
+
+        def wrench():
+            feeder.publish(keys.WRENCH, Wrench(stamp_ns=bus.now_ns, force_n=(0.0, LOAD_N, -GRIP_N),
+                                               torque_nm=(0.0, 0.0, 0.0), status=0, valid=True))
+
+        wrench()
+        bus.run_for(0.001)
+        feeder.publish(keys.FRAME, Frame.from_image(render_contact(radius_px=A_PX, noise_sigma=2.0, rng=1),
+                                                    bus.now_ns))
+        bus.run_for(0.001)
+        wrench()
+        bus.run_for(0.001)
+        loaded = render_contact(radius_px=A_PX, offset_px=(0.0, DELTA_PX), noise_sigma=2.0, rng=2)
+        feeder.publish(keys.FRAME, Frame.from_image(loaded, bus.now_ns, seq=1))
+        bus.run_for(late_s)
+        wrench()
+        bus.run_for(0.1)
+    assert [e.frame_seq for e in out] == [0, 1]
+    return out[1]
+
+
+def test_a_late_wrench_times_out_by_the_clock():
+    assert _late_wrench(None, 0.05).reason == "wrench_timeout"  # 50 ms > --max-wait-ms 20
+    assert _late_wrench(None, 0.005).valid
+
+
+def test_the_replays_timeouts_follow_the_live_run_not_the_clock():
+    """As `slipgrip estimate` runs it: the recorder's receive times are not the
+    estimator's, so the live run's answers say which frames timed out."""
+    late = _late_wrench({}, 0.05)
+    assert late.valid and late.wrench_skew_ns == 50 * MS  # it waited for the sample
+    timed_out = _late_wrench({1: "wrench_timeout"}, 0.005)
+    assert timed_out.reason == "wrench_timeout" and timed_out.wrench_skew_ns == -1
+    assert _late_wrench({0: "no_wrench"}, 0.005).valid  # another frame's answer

@@ -10,6 +10,7 @@ from dataclasses import asdict
 
 import pytest
 
+from common import keys
 from common.messages import SlipEstimate, decode
 from services.estimator.offline import live_estimates
 from services.estimator.offline import main as estimate_main
@@ -52,19 +53,42 @@ def test_the_loop_holds_the_load(realtime_run):
     assert step.final_grip_force_n == pytest.approx(step.ideal_grip_force_n, rel=0.15)
 
 
-def test_offline_estimate_reproduces_the_live_one(realtime_run, tmp_path):
-    out = tmp_path / "est.mcap"
+def _offline(realtime_run, out, *extra: str) -> tuple[list[bytes], list[bytes]]:
     # the live estimator's settings (the runner compensates the loopback bus's latency)
     assert estimate_main([str(realtime_run.mcap), "-o", str(out), "--wrench-latency-ms",
-                          repr(LOOPBACK_WRENCH_LATENCY_MS)]) == 0
+                          repr(LOOPBACK_WRENCH_LATENCY_MS), *extra]) == 0
+    frames = {m.seq for m in iter_messages(realtime_run.mcap) if m.key.endswith("/" + keys.FRAME)}
     live = live_estimates(str(realtime_run.mcap))
+    # a frame still in flight to the recorder when it stopped has its live estimate
+    # in the file but is not there itself; the offline run can answer only the rest
+    recorded = [p for p in live if decode(p, SlipEstimate).frame_seq in frames]
+    assert len(recorded) > 100 and len(live) - len(recorded) <= 1
     offline = [m.payload for m in iter_messages(out)]
-    assert len(live) > 100
     # the recorder stops first, so the live estimate of the last recorded frame may
-    # not be in the file; everything the file holds is reproduced bit for bit
-    assert 0 <= len(offline) - len(live) <= 1
-    for i, (a, b) in enumerate(zip(live, offline, strict=False)):
+    # not be in the file
+    assert 0 <= len(offline) - len(recorded) <= 1
+    return recorded, offline
+
+
+def _differences(live: list[bytes], offline: list[bytes]) -> list[tuple[dict, dict]]:
+    out = []
+    for a, b in zip(live, offline, strict=False):
         if a != b:
-            la, lb = asdict(decode(a, SlipEstimate)), asdict(decode(b, SlipEstimate))
-            diff = {k: (la[k], lb[k]) for k in la if repr(la[k]) != repr(lb[k])}
-            raise AssertionError(f"estimate {i} (frame {la['frame_seq']}) differs, live vs offline: {diff}")
+            out.append((asdict(decode(a, SlipEstimate)), asdict(decode(b, SlipEstimate))))
+    return out
+
+
+def test_offline_estimate_reproduces_the_live_one(realtime_run, tmp_path):
+    live, offline = _offline(realtime_run, tmp_path / "est.mcap")
+    for la, lb in _differences(live, offline):
+        diff = {k: (la[k], lb[k]) for k in la if repr(la[k]) != repr(lb[k])}
+        raise AssertionError(f"frame {la['frame_seq']} differs, live vs offline: {diff}")
+
+
+def test_offline_estimate_by_the_recorders_times_differs_only_in_timeouts(realtime_run, tmp_path):
+    """The recorder's receive times stand in for the estimator's: a frame may time
+    out in one and not the other (a stall of one process), nothing else differs."""
+    live, offline = _offline(realtime_run, tmp_path / "est.mcap", "--timeouts", "recorded")
+    for la, lb in _differences(live, offline):
+        assert la["frame_seq"] == lb["frame_seq"]
+        assert "wrench_timeout" in (la["reason"], lb["reason"]), (la, lb)
