@@ -61,7 +61,7 @@ PROBE = Path(__file__).with_name("publish_probe.py")
 TUNING = ["--cpu-dma-latency-us", "0", "--rt-priority", "10"]
 CONFIGS = {  # name -> (estimator flags, controller flags)
     "default": ([], []),
-    "tuned": (["--alignment", "extrapolate", *TUNING], TUNING),
+    "tuned": (["--alignment", "extrapolate", "--prewarm-ms", "3", *TUNING], TUNING),
 }
 
 

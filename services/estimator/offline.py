@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import dataclasses
 import logging
 import math
 import sys
@@ -75,7 +76,8 @@ def run_offline(
     input_path: str, output_path: str, args: argparse.Namespace, *, progress: bool = True
 ) -> tuple[list[SlipEstimate], float, float]:
     """Estimate over a recording; returns (estimates, recording seconds, wall seconds)."""
-    settings = estimator_settings(args, rig_settings(args))
+    # as fast as it goes: nothing to prewarm between frames
+    settings = dataclasses.replace(estimator_settings(args, rig_settings(args)), prewarm_ms=0.0)
     rig = args.rig
     # one pass: the inputs (of the first rig that has any, unless --rig says which)
     # and the live estimates, which say where to start and where to re-tare

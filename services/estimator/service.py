@@ -36,9 +36,11 @@ estimator's (see offline.py).
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import logging
 import math
+import statistics
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -49,7 +51,7 @@ from common import keys
 from common.config import RigSettings
 from common.errors import ConfigError, ContactImageError
 from common.estimation import SlipResult, estimate_slip
-from common.messages import Frame, SlipEstimate, Wrench
+from common.messages import Frame, SlipEstimate, Wrench, encode
 from common.runtime import Runtime, Timer
 from common.vision import ContactMeasurement, Template, analyze_contact, load_image
 from services.estimator.alignment import Aligned, Lookup, WrenchBuffer, WrenchSample
@@ -57,6 +59,8 @@ from services.estimator.alignment import Aligned, Lookup, WrenchBuffer, WrenchSa
 log = logging.getLogger(__name__)
 
 NAN = math.nan
+PREWARM_INTERVALS = 8  # frame intervals whose median predicts the next frame
+PREWARM_MIN_PERIOD_MS = 10.0  # faster frames keep the caches warm: no prewarm
 ALIGNMENTS = ("interpolate", "extrapolate")
 
 
@@ -81,6 +85,9 @@ class EstimatorSettings:
     # how long before its stamp a wrench was measured (bus transfer, the sensor's own
     # filter): subtracted from every wrench stamp before the alignment
     wrench_latency_ms: float = 0.0
+    # this long before the next frame is due, run the newest frame's whole path again
+    # without publishing, so the next frame finds warm caches; 0: off (see prewarm())
+    prewarm_ms: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.max_skew_ms > 0:
@@ -93,6 +100,8 @@ class EstimatorSettings:
             raise ConfigError(f"template_frames = {self.template_frames!r}: must be in [1, 10000]")
         if not 0 <= self.wrench_latency_ms <= 100:
             raise ConfigError(f"wrench_latency_ms = {self.wrench_latency_ms!r}: must be in [0, 100] ms")
+        if not 0 <= self.prewarm_ms <= 100:
+            raise ConfigError(f"prewarm_ms = {self.prewarm_ms!r}: must be in [0, 100] ms")
         if not self.gross_slip_px > 0:
             raise ConfigError(f"gross_slip_px = {self.gross_slip_px!r}: must be > 0")
         if not (self.displacement_noise_px >= 0 and self.force_noise_n >= 0):
@@ -132,6 +141,10 @@ class EstimatorService:
         self._pending: deque[_Pending] = deque()
         self._last_frame: tuple[int, int] | None = None  # (seq, stamp) of the newest frame
         self._last_dot_px: tuple[float, float] | None = None
+        self._arrivals: deque[int] = deque(maxlen=PREWARM_INTERVALS + 1)  # analysed frames' receipt
+        self._warm: Frame | None = None  # the newest analysed frame
+        self._warm_timer: Timer | None = None
+        self.prewarms = 0
         self.gross_slips = 0
         self.dropped_too_old = 0
         self.dropped_duplicate = 0
@@ -190,6 +203,8 @@ class EstimatorService:
             self.dropped_duplicate += 1  # a repeated or older frame is not new data
             return
         self._last_frame = (msg.seq, msg.stamp_ns)
+        assert self.rt is not None
+        arrived_ns = self.rt.now_ns()
         image = msg.image()
         if self.template is None:
             self._template_images.append(image.copy())
@@ -233,6 +248,53 @@ class EstimatorService:
         self._resolve_pending()
         if self._pending and self._pending[-1] is pending and self._timeouts is None:  # wake at its deadline
             pending.timeout = self.rt.call_later(self.settings.max_wait_ms * 1e-3, self.on_deadline)
+        self._schedule_prewarm(msg, arrived_ns)  # after the estimate is out: off the frame's path
+
+    # ------------------------------------------------------------------ prewarm
+    def _schedule_prewarm(self, frame: Frame, arrived_ns: int) -> None:
+        """Arm prewarm() for prewarm_ms before the next frame is due: the newest
+        frame's receipt plus the median of the last PREWARM_INTERVALS intervals."""
+        if self.settings.prewarm_ms <= 0:
+            return
+        assert self.rt is not None
+        now = self.rt.now_ns()
+        self._arrivals.append(arrived_ns)
+        self._warm = frame
+        if self._warm_timer is not None:
+            self._warm_timer.cancel()
+            self._warm_timer = None
+        if len(self._arrivals) < 3:
+            return
+        times = list(self._arrivals)
+        period_ns = statistics.median(b - a for a, b in itertools.pairwise(times))
+        if period_ns < PREWARM_MIN_PERIOD_MS * 1e6:
+            return  # frames this close keep the caches warm themselves
+        delay_ns = times[-1] + period_ns - self.settings.prewarm_ms * 1e6 - now
+        if delay_ns > 0:
+            self._warm_timer = self.rt.call_later(delay_ns * 1e-9, self.prewarm)
+
+    def prewarm(self) -> None:
+        """Run the newest frame's path again, from its pixels to the encoded estimate,
+        and drop the result. After a frame period of idle (33 ms at 30 fps) the caches
+        hold other processes' data, and the analysis and the Python that follows it take
+        two to ten times as long as back to back (bench/test_vision.py). Nothing is
+        published and no state changes."""
+        self._warm_timer = None
+        frame, template = self._warm, self.template
+        if frame is None or template is None:
+            return
+        assert self.rt is not None
+        vision = self.settings.rig.vision
+        try:
+            m = analyze_contact(frame.image(), threshold=self._threshold, method=vision.method)  # type: ignore[arg-type]
+        except ContactImageError:
+            return
+        p = _Pending(frame.seq, self.rt.now_ns(), 0, m, template.eccentricity(m), None)
+        _, aligned = self.buffer.lookup(p.stamp_ns, extrapolate=self._extrapolate)
+        if aligned is None:
+            aligned = Aligned((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0)
+        encode(self._estimate(p, aligned))
+        self.prewarms += 1
 
     # ------------------------------------------------------------------ output
     def _resolve_pending(self, expire: bool = False) -> None:
@@ -277,6 +339,9 @@ class EstimatorService:
         return m.contact_radius_px / self.settings.rig.vision.pixels_per_m
 
     def _publish_estimate(self, p: _Pending, w: Aligned) -> None:
+        self._publish(self._estimate(p, w))
+
+    def _estimate(self, p: _Pending, w: Aligned) -> SlipEstimate:
         rig = self.settings.rig
         f_l = math.hypot(w.force_n[0], w.force_n[1])
         a_m = self._radius_m(p.measurement)
@@ -285,24 +350,22 @@ class EstimatorService:
             displacement_noise_m=self.settings.displacement_noise_px / rig.vision.pixels_per_m,
             force_noise_n=self.settings.force_noise_n,
         )
-        self._publish(
-            SlipEstimate(
-                stamp_ns=p.stamp_ns,
-                phi=r.phi,
-                gamma=r.gamma,
-                alpha=r.alpha,
-                contact_radius_m=a_m,
-                eccentricity=p.ecc,
-                displacement_m=r.displacement_m,
-                tangential_force_n=f_l,
-                normal_force_n=abs(w.force_n[2]),
-                valid=r.valid,
-                reason=r.reason,
-                frame_seq=p.frame_seq,
-                wrench_skew_ns=w.skew_ns,
-                phi_std=r.phi_std if r.valid and math.isfinite(r.phi_std) else None,
-                dot_shift_m=self._shift_m(p.dot_shift_px),
-            )
+        return SlipEstimate(
+            stamp_ns=p.stamp_ns,
+            phi=r.phi,
+            gamma=r.gamma,
+            alpha=r.alpha,
+            contact_radius_m=a_m,
+            eccentricity=p.ecc,
+            displacement_m=r.displacement_m,
+            tangential_force_n=f_l,
+            normal_force_n=abs(w.force_n[2]),
+            valid=r.valid,
+            reason=r.reason,
+            frame_seq=p.frame_seq,
+            wrench_skew_ns=w.skew_ns,
+            phi_std=r.phi_std if r.valid and math.isfinite(r.phi_std) else None,
+            dot_shift_m=self._shift_m(p.dot_shift_px),
         )
 
     def _publish_invalid(
@@ -358,6 +421,10 @@ def add_estimator_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--wrench-latency-ms", type=float, default=d.wrench_latency_ms,
                    help="how long before its stamp a wrench was measured (transfer, sensor filter); "
                         "subtracted before the alignment (%(default)s ms)")
+    g.add_argument("--prewarm-ms", type=float, default=d.prewarm_ms, metavar="MS",
+                   help="this long before the next frame is due, run the newest frame's path again "
+                        "without publishing, so the next frame finds warm caches; for frame periods "
+                        "of 10 ms and more; 0: off (%(default)s)")
     g.add_argument("--gross-slip-px", type=float, default=d.gross_slip_px,
                    help="a dot jump between frames above this is gross slip (%(default)s px)")
     g.add_argument("--displacement-noise-px", type=float, default=d.displacement_noise_px,
@@ -379,4 +446,5 @@ def estimator_settings(args: argparse.Namespace, rig: RigSettings) -> EstimatorS
         gross_slip_px=args.gross_slip_px,
         wrench_latency_ms=args.wrench_latency_ms,
         force_noise_n=args.force_noise_n,
+        prewarm_ms=args.prewarm_ms,
     )

@@ -6,7 +6,7 @@ import pytest
 
 from common import keys
 from common.inprocess import InProcessBus
-from common.messages import Frame, SlipEstimate, Wrench
+from common.messages import Frame, SlipEstimate, Wrench, encode
 from common.physics import Finger, displacement_m, grip_force_for_radius_n
 from common.render import render_contact
 from services.estimator.service import EstimatorService, EstimatorSettings
@@ -23,23 +23,24 @@ LOAD_N = PHI * MU * GRIP_N
 DELTA_PX = displacement_m(PHI, MU, GRIP_N, Finger()) * PPM
 
 
-def _run(dot_positions, load_n=LOAD_N):
-    """Frames every 40 ms with the dot at the given x (px), wrench every 2 ms; the load
-    and the disc's offset are those of phi = 0.3 after the ten template frames."""
+def _run(dot_positions, load_n=LOAD_N, frame_every=20, **settings):
+    """Frames every ``frame_every`` wrench periods of 2 ms (40 ms) with the dot at the
+    given x (px); the load and the disc's offset are those of phi = 0.3 after the ten
+    template frames."""
     out: list[SlipEstimate] = []
     with InProcessBus(start_ns=T0) as bus:
-        est = EstimatorService(EstimatorSettings())
+        est = EstimatorService(EstimatorSettings(**settings))
         bus.add(est)
         bus.runtime("probe").subscribe(keys.SLIP, SlipEstimate, out.append)
         feeder = bus.runtime("feeder")
         n = len(dot_positions)
-        for i in range(n * 20 + 20):
+        for i in range(n * frame_every + 20):
             bus.run_until(T0 + i * 2 * MS)
-            loaded = i >= 10 * 20
+            loaded = i >= 10 * frame_every
             feeder.publish(keys.WRENCH, Wrench(stamp_ns=bus.now_ns, force_n=(0.0, load_n if loaded else 0.0, -GRIP_N),
                                                torque_nm=(0.0, 0.0, 0.0), status=0, valid=True))
-            if i % 20 == 0 and i // 20 < n:
-                x = dot_positions[i // 20]
+            if i % frame_every == 0 and i // frame_every < n:
+                x = dot_positions[i // frame_every]
                 img = render_contact(radius_px=A_PX, dot_px=(x, 120.0), offset_px=(0.0, DELTA_PX if loaded else 0.0),
                                      noise_sigma=2.0, rng=i)
                 feeder.publish(keys.FRAME, Frame.from_image(img, bus.now_ns))
@@ -162,3 +163,17 @@ def test_the_replays_timeouts_follow_the_live_run_not_the_clock():
     timed_out = _late_wrench({1: "wrench_timeout"}, 0.005)
     assert timed_out.reason == "wrench_timeout" and timed_out.wrench_skew_ns == -1
     assert _late_wrench({0: "no_wrench"}, 0.005).valid  # another frame's answer
+
+
+def test_prewarm_reruns_the_frame_path_before_the_next_frame_and_changes_nothing():
+    xs = [160.0] * 20
+    est_off, off, _ = _run(xs)
+    est_on, on, _ = _run(xs, prewarm_ms=3.0)
+    assert est_off.prewarms == 0
+    # armed after each analysed frame from the third on (two intervals known), for
+    # 3 ms before the next is due (the last one's fires in the run's tail)
+    analysed = len(xs) - 9  # the tenth frame makes the template and is analysed too
+    assert est_on.prewarms == analysed - 2
+    assert [encode(e) for e in on] == [encode(e) for e in off]
+    fast, _, _ = _run(xs, frame_every=2, prewarm_ms=3.0)  # 4 ms apart: caches stay warm
+    assert fast.prewarms == 0
