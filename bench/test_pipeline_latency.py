@@ -16,9 +16,10 @@ Two configurations of the estimator and the controller (CONFIGS):
   stamp (``--alignment interpolate``), so the wrench period bounds part of the
   latency (about half a period on average): hence 500 Hz and 1 kHz.
 - ``tuned``: the estimator extends the line of the recent samples instead of
-  waiting (``--alignment extrapolate``), and both hold a CPU latency request and run their
-  service thread under SCHED_FIFO (common.tuning). Needs root; skipped (and said so)
-  without it.
+  waiting (``--alignment extrapolate``) and reruns the newest frame's path 3 ms before
+  the next is due (``--prewarm-ms 3``, common.prewarm), and both hold a CPU latency
+  request and run their threads under SCHED_FIFO (common.tuning). Needs root; skipped
+  (and said so) without it.
 
 In the same run, a bare zenoh publisher process (this file, ``bare``) puts 76,800-byte
 payloads (the frame's bytes, send time in the first 8) at the same rate to a bare

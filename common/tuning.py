@@ -10,9 +10,12 @@ Two opt-in settings, both off by default and both Linux's standard means:
   third less with the request held (``bench/test_vision.py -k idle``; figures in
   docs/running.md). The request is system-wide and costs power: an idle CPU
   spins. The kernel drops it when the process exits, however it exits.
-- ``--rt-priority N``: run the service thread under SCHED_FIFO at priority N
-  (1..99), so that ordinary processes cannot preempt it; zenoh's own threads keep
-  their policy.
+- ``--rt-priority N``: run the service's threads under SCHED_FIFO at priority N
+  (1..99), so that ordinary processes cannot preempt them: the service thread and
+  zenoh's own (which receive and send), the threads there when the service starts
+  and those they start later. The kernel's RT throttling
+  (``/proc/sys/kernel/sched_rt_runtime_us``, 95 % by default) still leaves the
+  rest of the system a share of each CPU.
 
 Both need privileges (root, or write access to the device; CAP_SYS_NICE or an
 rtprio limit). A request that cannot be met is logged as a warning and the service
@@ -22,6 +25,7 @@ runs on untuned: tuning changes how fast, never what, a service computes.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import resource
@@ -58,7 +62,8 @@ def add_tuning_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
                    help="hold a PM QoS request keeping the CPUs out of idle states slower to wake "
                         "than this, while the service runs (0: they poll); system-wide, costs power")
     g.add_argument("--rt-priority", type=int, default=None, metavar="N",
-                   help="run the service thread under SCHED_FIFO at priority N (1..99)")
+                   help="run the service's threads (its own and zenoh's) under SCHED_FIFO at "
+                        "priority N (1..99)")
     return parser
 
 
@@ -123,14 +128,21 @@ def current_cpu_latency_us(device: str = CPU_DMA_LATENCY) -> int:
         return int(struct.unpack("=i", f.read(4))[0])
 
 
-def set_rt_priority(priority: int) -> bool:
-    """Put the calling thread under SCHED_FIFO at ``priority``; False (and a warning)
-    when the system refuses."""
+def set_rt_priority(priority: int, *, all_threads: bool = False) -> bool:
+    """Put the calling thread (``all_threads``: every thread of this process) under
+    SCHED_FIFO at ``priority``; threads started from one later inherit it. False (and
+    a warning) when the system refuses."""
+    param = os.sched_param(priority)
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        if all_threads:
+            for tid in os.listdir("/proc/self/task"):
+                with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
+                    os.sched_setscheduler(int(tid), os.SCHED_FIFO, param)
+        else:
+            os.sched_setscheduler(0, os.SCHED_FIFO, param)
     except (OSError, AttributeError) as err:
         log.warning("cannot run under SCHED_FIFO at priority %s: %s (needs root, CAP_SYS_NICE or an "
                     "rtprio limit); running at normal priority", priority, err)
         return False
-    log.info("service thread under SCHED_FIFO at priority %s", priority)
+    log.info("%s under SCHED_FIFO at priority %s", "all threads" if all_threads else "this thread", priority)
     return True

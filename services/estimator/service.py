@@ -36,11 +36,9 @@ estimator's (see offline.py).
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import logging
 import math
-import statistics
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -52,6 +50,7 @@ from common.config import RigSettings
 from common.errors import ConfigError, ContactImageError
 from common.estimation import SlipResult, estimate_slip
 from common.messages import Frame, SlipEstimate, Wrench, encode
+from common.prewarm import Prewarm, check_lead_ms
 from common.runtime import Runtime, Timer
 from common.vision import ContactMeasurement, Template, analyze_contact, load_image
 from services.estimator.alignment import Aligned, Lookup, WrenchBuffer, WrenchSample
@@ -59,8 +58,6 @@ from services.estimator.alignment import Aligned, Lookup, WrenchBuffer, WrenchSa
 log = logging.getLogger(__name__)
 
 NAN = math.nan
-PREWARM_INTERVALS = 8  # frame intervals whose median predicts the next frame
-PREWARM_MIN_PERIOD_MS = 10.0  # faster frames keep the caches warm: no prewarm
 ALIGNMENTS = ("interpolate", "extrapolate")
 
 
@@ -100,8 +97,7 @@ class EstimatorSettings:
             raise ConfigError(f"template_frames = {self.template_frames!r}: must be in [1, 10000]")
         if not 0 <= self.wrench_latency_ms <= 100:
             raise ConfigError(f"wrench_latency_ms = {self.wrench_latency_ms!r}: must be in [0, 100] ms")
-        if not 0 <= self.prewarm_ms <= 100:
-            raise ConfigError(f"prewarm_ms = {self.prewarm_ms!r}: must be in [0, 100] ms")
+        check_lead_ms(self.prewarm_ms)
         if not self.gross_slip_px > 0:
             raise ConfigError(f"gross_slip_px = {self.gross_slip_px!r}: must be > 0")
         if not (self.displacement_noise_px >= 0 and self.force_noise_n >= 0):
@@ -141,10 +137,8 @@ class EstimatorService:
         self._pending: deque[_Pending] = deque()
         self._last_frame: tuple[int, int] | None = None  # (seq, stamp) of the newest frame
         self._last_dot_px: tuple[float, float] | None = None
-        self._arrivals: deque[int] = deque(maxlen=PREWARM_INTERVALS + 1)  # analysed frames' receipt
-        self._warm: Frame | None = None  # the newest analysed frame
-        self._warm_timer: Timer | None = None
-        self.prewarms = 0
+        self._warm: Frame | None = None  # the newest analysed frame, for prewarm()
+        self._prewarm: Prewarm | None = None
         self.gross_slips = 0
         self.dropped_too_old = 0
         self.dropped_duplicate = 0
@@ -155,8 +149,13 @@ class EstimatorService:
             self.template = self._make_template([image])
 
     # ------------------------------------------------------------------ wiring
+    @property
+    def prewarms(self) -> int:
+        return self._prewarm.runs if self._prewarm is not None else 0
+
     def attach(self, rt: Runtime) -> None:
         self.rt = rt
+        self._prewarm = Prewarm(rt, self.settings.prewarm_ms, self.prewarm)
         rt.subscribe(keys.WRENCH, Wrench, self.on_wrench)
         rt.subscribe(keys.FRAME, Frame, self.on_frame)
         rt.queryable("estimator/template", self.on_template_query)
@@ -248,38 +247,16 @@ class EstimatorService:
         self._resolve_pending()
         if self._pending and self._pending[-1] is pending and self._timeouts is None:  # wake at its deadline
             pending.timeout = self.rt.call_later(self.settings.max_wait_ms * 1e-3, self.on_deadline)
-        self._schedule_prewarm(msg, arrived_ns)  # after the estimate is out: off the frame's path
+        self._warm = msg
+        assert self._prewarm is not None
+        self._prewarm.arrived(arrived_ns)  # after the estimate is out: off the frame's path
 
     # ------------------------------------------------------------------ prewarm
-    def _schedule_prewarm(self, frame: Frame, arrived_ns: int) -> None:
-        """Arm prewarm() for prewarm_ms before the next frame is due: the newest
-        frame's receipt plus the median of the last PREWARM_INTERVALS intervals."""
-        if self.settings.prewarm_ms <= 0:
-            return
-        assert self.rt is not None
-        now = self.rt.now_ns()
-        self._arrivals.append(arrived_ns)
-        self._warm = frame
-        if self._warm_timer is not None:
-            self._warm_timer.cancel()
-            self._warm_timer = None
-        if len(self._arrivals) < 3:
-            return
-        times = list(self._arrivals)
-        period_ns = statistics.median(b - a for a, b in itertools.pairwise(times))
-        if period_ns < PREWARM_MIN_PERIOD_MS * 1e6:
-            return  # frames this close keep the caches warm themselves
-        delay_ns = times[-1] + period_ns - self.settings.prewarm_ms * 1e6 - now
-        if delay_ns > 0:
-            self._warm_timer = self.rt.call_later(delay_ns * 1e-9, self.prewarm)
-
     def prewarm(self) -> None:
         """Run the newest frame's path again, from its pixels to the encoded estimate,
         and drop the result. After a frame period of idle (33 ms at 30 fps) the caches
-        hold other processes' data, and the analysis and the Python that follows it take
-        two to ten times as long as back to back (bench/test_vision.py). Nothing is
-        published and no state changes."""
-        self._warm_timer = None
+        hold other processes' data (common.prewarm). Nothing is published and no state
+        changes."""
         frame, template = self._warm, self.template
         if frame is None or template is None:
             return
@@ -294,7 +271,6 @@ class EstimatorService:
         if aligned is None:
             aligned = Aligned((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0)
         encode(self._estimate(p, aligned))
-        self.prewarms += 1
 
     # ------------------------------------------------------------------ output
     def _resolve_pending(self, expire: bool = False) -> None:

@@ -6,8 +6,11 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import subprocess
+import sys
 import threading
 from collections.abc import Callable
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -56,7 +59,7 @@ def test_a_request_that_cannot_be_made_warns_and_runs_untuned(tmp_path, caplog) 
 
 
 @needs_fifo
-def test_rt_priority_is_set_on_the_calling_thread_only() -> None:
+def test_rt_priority_is_set_on_the_calling_thread_or_on_all() -> None:
     seen: dict[str, int] = {}
 
     def worker() -> None:
@@ -69,6 +72,30 @@ def test_rt_priority_is_set_on_the_calling_thread_only() -> None:
     t.join()
     assert seen == {"policy": os.SCHED_FIFO, "priority": 7}
     assert os.sched_getscheduler(0) == os.SCHED_OTHER  # this thread is untouched
+
+
+
+SWEEP = """
+import os, threading
+from common.tuning import set_rt_priority
+stop = threading.Event()
+before = threading.Thread(target=stop.wait)  # a thread already there
+before.start()
+assert set_rt_priority(3, all_threads=True)
+after = threading.Thread(target=stop.wait)  # one started later inherits it
+after.start()
+print(sorted({(os.sched_getscheduler(int(t)), os.sched_getparam(int(t)).sched_priority)
+              for t in os.listdir("/proc/self/task")}), len(os.listdir("/proc/self/task")))
+stop.set()
+"""
+
+
+@needs_fifo
+def test_rt_priority_on_all_threads_covers_those_there_and_those_to_come() -> None:
+    # in a child: a sweep of this test process would leave its other threads real-time
+    out = subprocess.run([sys.executable, "-c", SWEEP], capture_output=True, text=True, timeout=30,
+                         cwd=Path(__file__).resolve().parents[2], check=True).stdout.split()
+    assert out == [f"[({os.SCHED_FIFO},", "3)]", "3"], out
 
 
 @needs_pm_qos
@@ -84,7 +111,10 @@ def test_a_service_holds_both_while_it_runs(
                             name="controller")
     watcher.wait(["controller"], [proc])
     assert current_cpu_latency_us() == value
-    assert os.sched_getscheduler(proc.pid) == os.SCHED_FIFO  # the main thread runs the service
-    assert os.sched_getparam(proc.pid).sched_priority == 5
+    threads = [int(t) for t in os.listdir(f"/proc/{proc.pid}/task")]
+    assert len(threads) > 3  # the service thread and zenoh's
+    for tid in threads:  # every one, zenoh's that receive and send included
+        assert os.sched_getscheduler(tid) == os.SCHED_FIFO, tid
+        assert os.sched_getparam(tid).sched_priority == 5, tid
     assert proc.stop(signal.SIGTERM) == 0, proc.output()
     assert current_cpu_latency_us() == before
