@@ -16,10 +16,11 @@ Two configurations of the estimator and the controller (CONFIGS):
   stamp (``--alignment interpolate``), so the wrench period bounds part of the
   latency (about half a period on average): hence 500 Hz and 1 kHz.
 - ``tuned``: the estimator extends the line of the recent samples instead of
-  waiting (``--alignment extrapolate``) and reruns the newest frame's path 3 ms before
-  the next is due (``--prewarm-ms 3``, common.prewarm), and both hold a CPU latency
-  request and run their threads under SCHED_FIFO (common.tuning). Needs root; skipped
-  (and said so) without it.
+  waiting (``--alignment extrapolate``) and reruns the newest frame's path 4 ms before
+  the next is due (``--prewarm-ms 4``, common.prewarm), and both hold a CPU latency
+  request and run their threads under SCHED_FIFO (common.tuning); the frame, wrench and
+  bare publishers run under SCHED_FIFO too, as tuned camera and force services would.
+  Needs root; skipped (and said so) without it.
 
 In the same run, a bare zenoh publisher process (this file, ``bare``) puts 76,800-byte
 payloads (the frame's bytes, send time in the first 8) at the same rate to a bare
@@ -50,20 +51,28 @@ import zenoh
 from common import keys
 from common.messages import CurrentCommand, Frame, SlipEstimate, decode, encode
 from common.transport import add_common_args, zenoh_config, zenoh_config_from_args
-from common.tuning import CpuLatencyRequest, cpu_latency_request_allowed, rt_priority_allowed
+from common.tuning import (
+    CpuLatencyRequest,
+    add_tuning_args,
+    cpu_latency_request_allowed,
+    rt_priority_allowed,
+    set_rt_priority,
+)
 from tests.conftest import ProcessManager, find_free_port, loopback_config, wait_until
 from tests.services.pipeline import case
 
 FRAME_BYTES = 320 * 240
 LOADED_K = case.NEUTRAL_FRAMES + 30  # one second into the ramp: phi 0.35
-DURATION_S = {30.0: 10.0, 200.0: 4.0}
+DURATION_S = {30.0: 30.0, 200.0: 4.0}  # 870 and 770 frames, for a steadier p99
 WARMUP_FRAMES = case.NEUTRAL_FRAMES + 20
 PROBE = Path(__file__).with_name("publish_probe.py")
 TUNING = ["--cpu-dma-latency-us", "0", "--rt-priority", "10"]
 CONFIGS = {  # name -> (estimator flags, controller flags)
     "default": ([], []),
-    "tuned": (["--alignment", "extrapolate", "--prewarm-ms", "3", *TUNING], TUNING),
+    "tuned": (["--alignment", "extrapolate", "--prewarm-ms", "4", *TUNING], TUNING),
 }
+# the frame, wrench and bare publishers, as the camera and force services would run
+SOURCE_FLAGS = {"default": [], "tuned": ["--rt-priority", "10"]}
 
 
 # ---------------------------------------------------------------------------- publishers
@@ -118,7 +127,10 @@ def main(argv: list[str]) -> int:
     parser.add_argument("kind", choices=("frames", "bare"))
     parser.add_argument("--fps", type=float, default=30.0)
     parser.add_argument("--count", type=int, default=300)
+    add_tuning_args(parser)
     args = parser.parse_args(argv)
+    if args.rt_priority is not None:  # as the camera would run, tuned
+        set_rt_priority(args.rt_priority, all_threads=True)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         (publish_frames if args.kind == "frames" else publish_bare)(args)
@@ -135,12 +147,12 @@ def _p50_p99_ms(latencies_ns: list[int]) -> tuple[float, float]:
     return float(np.percentile(arr, 50)), float(np.percentile(arr, 99))
 
 
-def _publisher(manager: ProcessManager, kind: str, rig: str, endpoint: str, fps: float, count: int):
+def _publisher(manager: ProcessManager, kind: str, rig: str, endpoint: str, fps: float, count: int, config: str):
     return manager.python(__file__, kind, "--rig", rig, "--connect", endpoint, "--fps", str(fps),
-                          "--count", str(count), "--log-level", "WARNING", name=kind)
+                          "--count", str(count), "--log-level", "WARNING", *SOURCE_FLAGS[config], name=kind)
 
 
-def _bare(manager: ProcessManager, endpoint: str, fps: float) -> list[int]:
+def _bare(manager: ProcessManager, endpoint: str, fps: float, config: str) -> list[int]:
     rig = f"b{uuid.uuid4().hex[:10]}"
     count = int(DURATION_S[fps] * fps)
     latencies: list[int] = []
@@ -155,7 +167,7 @@ def _bare(manager: ProcessManager, endpoint: str, fps: float) -> list[int]:
 
     with zenoh.open(zenoh_config(connect=[endpoint])) as session:
         sub = session.declare_subscriber(keys.full_key(rig, "bench/bare"), on_sample)
-        proc = _publisher(manager, "bare", rig, endpoint, fps, count)
+        proc = _publisher(manager, "bare", rig, endpoint, fps, count, config)
         assert proc.wait(DURATION_S[fps] + 30) == 0, proc.output()
         wait_until(lambda: len(latencies) >= count - WARMUP_FRAMES - 2, 5.0, what="bare samples")
         sub.undeclare()
@@ -210,10 +222,10 @@ def _pipeline(manager: ProcessManager, endpoint: str, fps: float, wrench_hz: flo
                                 *common, *controller_flags, name="controller"),
                  manager.python("-m", "tests.services.pipeline.wrench_publisher", *common,
                                 "--rate-hz", str(wrench_hz), "--constant-scene-s", str(LOADED_K / case.FPS),
-                                name="wrench")]
+                                *SOURCE_FLAGS[config], name="wrench")]
         wait_until(lambda: {"estimator", "controller", "wrench_publisher"} <= alive(), 30.0, 0.1,
                    what="services alive")
-        frames = _publisher(manager, "frames", rig, endpoint, fps, count)
+        frames = _publisher(manager, "frames", rig, endpoint, fps, count, config)
         assert frames.wait(DURATION_S[fps] + 30) == 0, frames.output()
         wait_until(lambda: len(slip_stamps) >= count - 1, 10.0, what="an estimate per frame")
         time.sleep(0.2)  # the commands of the last estimates
@@ -245,7 +257,7 @@ def test_frame_to_command_latency(tmp_path: Path) -> None:
                     with contextlib.ExitStack() as tuning:
                         if config == "tuned":
                             tuning.enter_context(CpuLatencyRequest(0))  # the bare floor, tuned alike
-                        bare = _bare(manager, endpoint, fps)
+                        bare = _bare(manager, endpoint, fps, config)
                     for wrench_hz in (500.0, 1000.0):
                         run = _pipeline(manager, endpoint, fps, wrench_hz, config, tmp_path)
                         rows.append((config, fps, wrench_hz, bare, run))

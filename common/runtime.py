@@ -618,14 +618,13 @@ def run_service(service: Service, args: argparse.Namespace, name: str | None = N
     try:
         if tuning.cpu_dma_latency_us is not None:
             latency.enter_context(CpuLatencyRequest(tuning.cpu_dma_latency_us))
-        # before the session opens, so the threads zenoh starts from this one inherit it
-        priority = tuning.rt_priority
-        fifo = priority is not None and set_rt_priority(priority)
+        if tuning.rt_priority is not None:
+            # every thread there now, before the session opens: the threads zenoh
+            # starts later inherit it from them
+            set_rt_priority(tuning.rt_priority, all_threads=True)
         rt.open()
         try:
             service.attach(rt)
-            if fifo and priority is not None:  # and those started from elsewhere meanwhile
-                set_rt_priority(priority, all_threads=True)
             code = rt.run()
         except Exception:
             log.exception("%s failed", service_name)

@@ -36,6 +36,7 @@ from common import keys
 from common.errors import MessageError
 from common.messages import Frame, Wrench, decode, encode
 from common.transport import add_common_args, zenoh_config_from_args
+from common.tuning import add_tuning_args, set_rt_priority
 from tests.services.pipeline import case
 
 log = logging.getLogger("wrench_publisher")
@@ -154,6 +155,7 @@ def run(args: argparse.Namespace, stop: threading.Event, wake: threading.Event) 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="wrench_publisher", description=__doc__.splitlines()[0])
     add_common_args(parser)
+    add_tuning_args(parser)
     parser.add_argument("--rate-hz", type=float, default=500.0, help="publication rate, Hz (%(default)s)")
     parser.add_argument("--max-hold-ms", type=float, default=100.0,
                         help="longest a sample waits for the frame of its instant, ms (%(default)s)")
@@ -165,6 +167,8 @@ def main(argv: list[str] | None = None) -> int:
         log.error("--rate-hz %s, --max-hold-ms %s: must be in (0, 10000] and [0, 1000]",
                   args.rate_hz, args.max_hold_ms)
         return 2
+    if args.rt_priority is not None:  # as the force service would run, tuned
+        set_rt_priority(args.rt_priority, all_threads=True)
     stop, wake = threading.Event(), threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
