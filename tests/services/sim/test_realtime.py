@@ -59,10 +59,12 @@ def _offline(realtime_run, out, *extra: str) -> tuple[list[bytes], list[bytes]]:
                           repr(LOOPBACK_WRENCH_LATENCY_MS), *extra]) == 0
     frames = {m.seq for m in iter_messages(realtime_run.mcap) if m.key.endswith("/" + keys.FRAME)}
     live = live_estimates(str(realtime_run.mcap))
-    # a frame still in flight to the recorder when it stopped has its live estimate
-    # in the file but is not there itself; the offline run can answer only the rest
+    # frames still in flight to the recorder when it stopped have their live estimates
+    # in the file but are not there themselves; the offline run can answer only the
+    # rest. A frame lost before the last recorded one would be a real loss.
     recorded = [p for p in live if decode(p, SlipEstimate).frame_seq in frames]
-    assert len(recorded) > 100 and len(live) - len(recorded) <= 1
+    unrecorded = [decode(p, SlipEstimate).frame_seq for p in live if p not in recorded]
+    assert len(recorded) > 100 and all(seq > max(frames) for seq in unrecorded), unrecorded
     offline = [m.payload for m in iter_messages(out)]
     # the recorder stops first, so the live estimate of the last recorded frame may
     # not be in the file
