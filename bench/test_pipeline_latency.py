@@ -56,7 +56,8 @@ from common.tuning import (
     add_tuning_args,
     cpu_latency_request_allowed,
     rt_priority_allowed,
-    set_rt_priority,
+    tuned,
+    tuning_settings,
 )
 from tests.conftest import ProcessManager, find_free_port, loopback_config, wait_until
 from tests.services.pipeline import case
@@ -129,11 +130,10 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--count", type=int, default=300)
     add_tuning_args(parser)
     args = parser.parse_args(argv)
-    if args.rt_priority is not None:  # as the camera would run, tuned
-        set_rt_priority(args.rt_priority, all_threads=True)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
-        (publish_frames if args.kind == "frames" else publish_bare)(args)
+        with tuned(tuning_settings(args)):  # as a tuned camera would run
+            (publish_frames if args.kind == "frames" else publish_bare)(args)
     except KeyboardInterrupt:
         return 0
     return 0

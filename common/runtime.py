@@ -46,7 +46,7 @@ from common import keys
 from common.errors import ConfigError, DeviceError, DeviceTimeoutError, MessageError
 from common.messages import Message, Status, decode, encode
 from common.transport import zenoh_config_from_args
-from common.tuning import CpuLatencyRequest, set_rt_priority, tuning_settings
+from common.tuning import tuned, tuning_settings
 
 log = logging.getLogger(__name__)
 
@@ -614,14 +614,9 @@ def run_service(service: Service, args: argparse.Namespace, name: str | None = N
         return 2
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     code = 0
-    latency = contextlib.ExitStack()
+    held = contextlib.ExitStack()
     try:
-        if tuning.cpu_dma_latency_us is not None:
-            latency.enter_context(CpuLatencyRequest(tuning.cpu_dma_latency_us))
-        if tuning.rt_priority is not None:
-            # every thread there now, before the session opens: the threads zenoh
-            # starts later inherit it from them
-            set_rt_priority(tuning.rt_priority, all_threads=True)
+        held.enter_context(tuned(tuning))  # before the session opens: zenoh's threads inherit it
         rt.open()
         try:
             service.attach(rt)
@@ -640,7 +635,7 @@ def run_service(service: Service, args: argparse.Namespace, name: str | None = N
         code = 2
     finally:
         rt.close()
-        latency.close()
+        held.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     log.info("%s stopped (exit %s)", service_name, code)

@@ -30,6 +30,7 @@ import logging
 import os
 import resource
 import struct
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 from common.errors import ConfigError
@@ -43,7 +44,7 @@ MAX_LATENCY_US = 2_000_000_000  # the kernel's "no constraint" value
 @dataclass(frozen=True)
 class TuningSettings:
     """``cpu_dma_latency_us``: None (off) or the largest idle-exit latency allowed;
-    ``rt_priority``: None (off) or the SCHED_FIFO priority of the service thread."""
+    ``rt_priority``: None (off) or the SCHED_FIFO priority of the service's threads."""
 
     cpu_dma_latency_us: int | None = None
     rt_priority: int | None = None
@@ -128,21 +129,31 @@ def current_cpu_latency_us(device: str = CPU_DMA_LATENCY) -> int:
         return int(struct.unpack("=i", f.read(4))[0])
 
 
-def set_rt_priority(priority: int, *, all_threads: bool = False) -> bool:
-    """Put the calling thread (``all_threads``: every thread of this process) under
-    SCHED_FIFO at ``priority``; threads started from one later inherit it. False (and
-    a warning) when the system refuses."""
+def set_rt_priority(priority: int) -> bool:
+    """Put every thread of this process under SCHED_FIFO at ``priority``; the threads
+    they start later inherit it. False (and a warning) when the system refuses."""
     param = os.sched_param(priority)
     try:
-        if all_threads:
-            for tid in os.listdir("/proc/self/task"):
-                with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
-                    os.sched_setscheduler(int(tid), os.SCHED_FIFO, param)
-        else:
-            os.sched_setscheduler(0, os.SCHED_FIFO, param)
+        for tid in os.listdir("/proc/self/task"):
+            with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
+                os.sched_setscheduler(int(tid), os.SCHED_FIFO, param)
     except (OSError, AttributeError) as err:
         log.warning("cannot run under SCHED_FIFO at priority %s: %s (needs root, CAP_SYS_NICE or an "
                     "rtprio limit); running at normal priority", priority, err)
         return False
-    log.info("%s under SCHED_FIFO at priority %s", "all threads" if all_threads else "this thread", priority)
+    log.info("all threads under SCHED_FIFO at priority %s", priority)
     return True
+
+
+@contextlib.contextmanager
+def tuned(settings: TuningSettings) -> Iterator[None]:
+    """Apply ``settings`` inside the block: the CPU latency request is held until it
+    ends, and every thread of the process is put under SCHED_FIFO (for the rest of
+    its life). Enter it before the zenoh session opens, so zenoh's threads inherit
+    the policy."""
+    with contextlib.ExitStack() as stack:
+        if settings.cpu_dma_latency_us is not None:
+            stack.enter_context(CpuLatencyRequest(settings.cpu_dma_latency_us))
+        if settings.rt_priority is not None:
+            set_rt_priority(settings.rt_priority)
+        yield

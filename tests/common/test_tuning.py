@@ -8,7 +8,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -23,7 +22,6 @@ from common.tuning import (
     cpu_latency_request_allowed,
     current_cpu_latency_us,
     rt_priority_allowed,
-    set_rt_priority,
 )
 from tests.conftest import ProcessManager
 from tests.services.pipeline.test_processes import AliveWatcher, service_args
@@ -58,30 +56,13 @@ def test_a_request_that_cannot_be_made_warns_and_runs_untuned(tmp_path, caplog) 
     assert "running untuned" in caplog.text and "No such file" in caplog.text
 
 
-@needs_fifo
-def test_rt_priority_is_set_on_the_calling_thread_or_on_all() -> None:
-    seen: dict[str, int] = {}
-
-    def worker() -> None:
-        assert set_rt_priority(7)
-        seen["policy"] = os.sched_getscheduler(0)
-        seen["priority"] = os.sched_getparam(0).sched_priority
-
-    t = threading.Thread(target=worker)
-    t.start()
-    t.join()
-    assert seen == {"policy": os.SCHED_FIFO, "priority": 7}
-    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # this thread is untouched
-
-
-
 SWEEP = """
 import os, threading
 from common.tuning import set_rt_priority
 stop = threading.Event()
 before = threading.Thread(target=stop.wait)  # a thread already there
 before.start()
-assert set_rt_priority(3, all_threads=True)
+assert set_rt_priority(3)
 after = threading.Thread(target=stop.wait)  # one started later inherits it
 after.start()
 print(sorted({(os.sched_getscheduler(int(t)), os.sched_getparam(int(t)).sched_priority)

@@ -33,10 +33,10 @@ from types import FrameType
 import zenoh
 
 from common import keys
-from common.errors import MessageError
+from common.errors import ConfigError, MessageError
 from common.messages import Frame, Wrench, decode, encode
 from common.transport import add_common_args, zenoh_config_from_args
-from common.tuning import add_tuning_args, set_rt_priority
+from common.tuning import add_tuning_args, tuned, tuning_settings
 from tests.services.pipeline import case
 
 log = logging.getLogger("wrench_publisher")
@@ -167,8 +167,11 @@ def main(argv: list[str] | None = None) -> int:
         log.error("--rate-hz %s, --max-hold-ms %s: must be in (0, 10000] and [0, 1000]",
                   args.rate_hz, args.max_hold_ms)
         return 2
-    if args.rt_priority is not None:  # as the force service would run, tuned
-        set_rt_priority(args.rt_priority, all_threads=True)
+    try:
+        tuning = tuning_settings(args)  # as the force service would run, tuned
+    except ConfigError as err:
+        log.error("%s", err)
+        return 2
     stop, wake = threading.Event(), threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -177,7 +180,8 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    return run(args, stop, wake)
+    with tuned(tuning):
+        return run(args, stop, wake)
 
 
 if __name__ == "__main__":
