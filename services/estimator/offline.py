@@ -37,13 +37,15 @@ from common.config import add_rig_args, rig_settings
 from common.errors import ConfigError, MessageError, SlipgripError
 from common.inprocess import InProcessBus
 from common.messages import SlipEstimate, decode, encode
-from services.estimator.service import EstimatorService, add_estimator_args, estimator_settings
+from services.estimator.service import (
+    TIMEOUT_REASONS,
+    EstimatorService,
+    add_estimator_args,
+    estimator_settings,
+)
 from services.recorder.mcapio import RecordingError, RecordingWriter, iter_messages, read_header
 
 log = logging.getLogger(__name__)
-
-#: the answers that depend on when the estimator received the wrench
-TIMEOUT_REASONS = ("wrench_timeout", "no_wrench")
 
 CSV_FIELDS = (
     "stamp_ns", "frame_seq", "valid", "reason", "phi", "gamma", "alpha", "contact_radius_m",

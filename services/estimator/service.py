@@ -59,6 +59,9 @@ log = logging.getLogger(__name__)
 
 NAN = math.nan
 ALIGNMENTS = ("interpolate", "extrapolate")
+WRENCH_TIMEOUT, NO_WRENCH = "wrench_timeout", "no_wrench"
+#: the answers that depend on when the estimator received the wrench
+TIMEOUT_REASONS = (WRENCH_TIMEOUT, NO_WRENCH)
 
 
 @dataclass(frozen=True)
@@ -164,7 +167,7 @@ class EstimatorService:
         """Publish what is still waiting, as timed out, so no frame goes unanswered."""
         while self._pending:
             p = self._pending.popleft()
-            self._publish_invalid(p.frame_seq, p.stamp_ns, "wrench_timeout", p.measurement, p.ecc,
+            self._publish_invalid(p.frame_seq, p.stamp_ns, WRENCH_TIMEOUT, p.measurement, p.ecc,
                                   p.dot_shift_px)
 
     # ------------------------------------------------------------------ template
@@ -240,7 +243,6 @@ class EstimatorService:
             log.info("gross slip: the dot moved %.2f px since the previous frame", shift)
             self._publish_invalid(msg.seq, msg.stamp_ns, "gross_slip", measurement, ecc, shift)
             return
-        assert self.rt is not None
         deadline = self.rt.now_ns() + int(self.settings.max_wait_ms * 1e6)
         pending = _Pending(msg.seq, msg.stamp_ns, deadline, measurement, ecc, shift)
         self._pending.append(pending)
@@ -302,7 +304,7 @@ class EstimatorService:
                 self.dropped_too_old += 1
                 log.debug("frame %s older than the wrench buffer: dropped", p.frame_seq)
             elif status in (Lookup.WAIT, Lookup.EMPTY):
-                reason = "wrench_timeout" if status is Lookup.WAIT else "no_wrench"
+                reason = WRENCH_TIMEOUT if status is Lookup.WAIT else NO_WRENCH
                 self._publish_invalid(p.frame_seq, p.stamp_ns, reason, p.measurement, p.ecc, p.dot_shift_px)
             else:
                 self._publish_invalid(p.frame_seq, p.stamp_ns, status.value, p.measurement, p.ecc,
