@@ -41,7 +41,6 @@ positions in px.
 
 from __future__ import annotations
 
-import functools
 import logging
 import math
 from collections.abc import Iterable
@@ -50,8 +49,8 @@ from typing import Literal
 
 import cv2
 import numpy as np
-import numpy.typing as npt
 
+from common import subpixel
 from common.errors import ContactImageError
 
 __all__ = [
@@ -168,49 +167,6 @@ def _check_args(threshold: object, method: str, median_ksize: int, edge_band_px:
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-@functools.cache
-def _kernel(size: int) -> np.ndarray:
-    return cv2.getStructuringElement(cv2.MORPH_RECT, (size, size))
-
-
-def _erode(mask: np.ndarray, size: int) -> npt.NDArray[np.uint8]:
-    return np.asarray(cv2.erode(mask, _kernel(size)), dtype=np.uint8)
-
-
-def _dilate(mask: np.ndarray, size: int) -> npt.NDArray[np.uint8]:
-    return np.asarray(cv2.dilate(mask, _kernel(size)), dtype=np.uint8)
-
-
-def _plane_fit(grey: np.ndarray, mask: np.ndarray) -> tuple[float, float, float] | None:
-    """Least-squares plane I = c0 + c1 x + c2 y over the pixels of mask (crop coordinates).
-
-    Returns None with fewer than 10 pixels or a degenerate layout.
-    """
-    found = cv2.findNonZero(mask)  # x, y pairs; much faster than np.nonzero
-    if found is None:
-        return None
-    points = np.asarray(found).reshape(-1, 2)
-    if len(points) < 10:
-        return None
-    ix, iy = points[:, 0], points[:, 1]
-    v = grey[iy, ix].astype(np.float64)
-    x = ix.astype(np.float64)
-    y = iy.astype(np.float64)
-    n = len(points)
-    mx, my, mv = float(x.sum()) / n, float(y.sum()) / n, float(v.sum()) / n
-    x -= mx
-    y -= my
-    v -= mv
-    sxx, syy, sxy = float(x @ x), float(y @ y), float(x @ y)
-    sxv, syv = float(x @ v), float(y @ v)
-    det = sxx * syy - sxy * sxy
-    if det <= 1e-9 * max(sxx * syy, 1.0):
-        return None
-    c1 = (syy * sxv - sxy * syv) / det
-    c2 = (sxx * syv - sxy * sxv) / det
-    return float(mv - c1 * mx - c2 * my), c1, c2
 
 
 def _split(cov: np.ndarray, fr: np.ndarray, fd: np.ndarray) -> tuple[float, float, float, float]:
@@ -407,9 +363,6 @@ def _analyze(
     x0, y0 = max(0, bx - margin), max(0, by - margin)
     x1, y1 = min(w_img, bx + bw + margin), min(h_img, by + bh + margin)
     ox, oy = bx - x0, by - y0  # the box inside C
-    cw, ch = x1 - x0, y1 - y0
-    xs = np.arange(cw, dtype=np.float64)
-    ys = np.arange(ch, dtype=np.float64)
     (dot_x, dot_y), (hx, hy, hw, hh) = dot
     dot_x, dot_y, hx, hy = dot_x + ox, dot_y + oy, hx + ox, hy + oy  # C coordinates
 
@@ -417,8 +370,12 @@ def _analyze(
     if method == "binary":
         filled = sg.filled
         cov = filled.astype(np.float64)
+        xs = np.arange(x1 - x0, dtype=np.float64)
+        ys = np.arange(y1 - y0, dtype=np.float64)
         fr = (xs > dot_x) + 0.5 * (xs == dot_x)
         fd = (ys > dot_y) + 0.5 * (ys == dot_y)
+        s1, s2, s3, s4 = _split(cov, fr, fd)
+        sum_x, sum_y = float(cov.sum(axis=0) @ xs), float(cov.sum(axis=1) @ ys)
         box = grey[y0:y1, x0:x1]
         contact_level = float(cv2.mean(box, mask=filled - sg.holes)[0])
         outside = 1 - filled  # the corners of the box
@@ -426,74 +383,29 @@ def _analyze(
             float(cv2.mean(box, mask=outside)[0]) if cv2.countNonZero(outside) else math.nan
         )
     else:
-        g = np.asarray(grey[y0:y1, x0:x1], dtype=np.float32)
-        filled = np.zeros((ch, cw), dtype=np.uint8)
-        filled[oy : oy + bh, ox : ox + bw] = sg.filled
-        k = 2 * edge_band_px + 1
-        interior = _erode(filled, k)
-        outer = _dilate(filled, k)
-        inner_ring = interior - _erode(interior, 5)
-        outer_ring = _dilate(outer, 5) - outer
-        # The dot (and 2 px around it, its blurred edge) is contact, except on
-        # the outermost pixel of the binary contact (a dot this close to the
-        # edge is partly cut by it, and its grey levels cannot tell the two apart).
-        inside = _erode(filled, 3)
-        dot_zone = np.zeros_like(filled)
-        dot_zone[oy : oy + bh, ox : ox + bw] = sg.holes
-        dot_zone = _dilate(dot_zone, 5) & inside
-        fg_fit = _plane_fit(g, inner_ring & (1 - dot_zone))
-        bg_fit = _plane_fit(g, outer_ring)
-        if fg_fit is None or bg_fit is None:
+        # One compiled pass over C (common.subpixel): band, planes, coverage, dot, split.
+        r = subpixel.measure(
+            np.ascontiguousarray(grey[y0:y1, x0:x1], dtype=np.float32),
+            sg.filled, sg.holes, ox, oy, edge_band_px, hx, hy, hw, hh, dot_x, dot_y,
+            _DOT_PAD_PX, _DOT_APERTURE_PX, _DOT_ITERATIONS,
+        )
+        if r[0] == subpixel.FIT_FAILED:
             raise ContactImageError(
                 "contact_at_border", "no room around the contact to estimate the grey levels"
             )
-        fits = (fg_fit, bg_fit)
-        # Span C - B and background B are planes over the crop; the lowest
-        # span is at a corner.
-        s0, s1_, s2_ = (f - b for f, b in zip(fg_fit, bg_fit, strict=True))
-        lowest = min(s0 + s1_ * x_ + s2_ * y_ for x_ in (0, cw - 1) for y_ in (0, ch - 1))
-        if lowest < min_contrast / 2:
+        if r[15] < min_contrast / 2:  # the lowest span C - B, at a corner of C
             raise ContactImageError(
-                "no_contact", f"contact only {lowest:.1f} grey levels above the background"
+                "no_contact", f"contact only {r[15]:.1f} grey levels above the background"
             )
-        xs32, ys32 = xs.astype(np.float32), ys.astype(np.float32)
-        span = (s0 + s1_ * xs32)[None, :] + (s2_ * ys32)[:, None]
-        bg = (bg_fit[0] + bg_fit[1] * xs32)[None, :] + (bg_fit[2] * ys32)[:, None]
-        band = (outer - interior).view(bool)
-        cov = np.where(band, (g - bg) / span, interior.astype(np.float32))
-        cov[dot_zone.view(bool)] = 1.0
+        fits = ((r[1], r[2], r[3]), (r[4], r[5], r[6]))
+        s1, s2, s3, s4 = float(r[7]), float(r[8]), float(r[9]), float(r[10])
+        sum_x, sum_y = float(r[11]), float(r[12])
+        dot_x, dot_y = float(r[13]), float(r[14])
 
-        # Dot: centroid of the darkness around the hole, inside the contact.
-        pad = _DOT_PAD_PX
-        wx0, wy0 = max(0, hx - pad), max(0, hy - pad)
-        wx1, wy1 = min(cw, hx + hw + pad), min(ch, hy + hh + pad)
-        fg_win = (fg_fit[0] + fg_fit[1] * xs[wx0:wx1])[None, :] + (fg_fit[2] * ys[wy0:wy1])[:, None]
-        dark = (fg_win - g[wy0:wy1, wx0:wx1]) * inside[wy0:wy1, wx0:wx1]
-        wxs, wys = xs[wx0:wx1], ys[wy0:wy1]
-        total = float(dark.sum())
-        if total > 0:
-            dot_x = float(dark.sum(axis=0) @ wxs) / total
-            dot_y = float(dark.sum(axis=1) @ wys) / total
-            aperture_px = max(hw, hh) / 2.0 + _DOT_APERTURE_PX
-            for _ in range(_DOT_ITERATIONS):
-                # Approximate pixel coverage of the aperture: 1 inside, a linear
-                # ramp one pixel wide across its rim, smooth in the centre.
-                dist = np.sqrt(((wxs - dot_x) ** 2)[None, :] + ((wys - dot_y) ** 2)[:, None])
-                weighted = dark * np.clip(aperture_px + 0.5 - dist, 0.0, 1.0)
-                total = float(weighted.sum())
-                if total <= 0:
-                    break
-                dot_x = float(weighted.sum(axis=0) @ wxs) / total
-                dot_y = float(weighted.sum(axis=1) @ wys) / total
-        fr = np.clip(xs + 0.5 - dot_x, 0.0, 1.0)
-        fd = np.clip(ys + 0.5 - dot_y, 0.0, 1.0)
-
-    s1, s2, s3, s4 = _split(cov, fr, fd)
     area = s1 + s2 + s3 + s4
     if area <= 0:
         raise ContactImageError("no_contact", "the contact's measured area is not positive")
-    cx = float(cov.sum(axis=0) @ xs) / area
-    cy = float(cov.sum(axis=1) @ ys) / area
+    cx, cy = sum_x / area, sum_y / area
     if fits is not None:
         (f0, f1, f2), (b0, b1, b2) = fits
         contact_level = f0 + f1 * cx + f2 * cy

@@ -1,0 +1,241 @@
+"""The sub-pixel measurement of a segmented contact, compiled (numba): ``measure``.
+
+``common.vision`` segments the contact with OpenCV (median, threshold, outline,
+holes filled); what follows, for the sub-pixel method, is a pass over the crop
+around it: the edge band, the two grey-level planes, the coverage, the dot's
+centroid and the quadrant split (see the ``common.vision`` docstring for the
+method). Written as numpy, that pass was some forty array operations of a few
+microseconds each; here it is one compiled call, which does the same arithmetic
+in float64 and takes about half the time (a third when the caches are cold, as
+they are for a frame that arrives after 33 ms of idle; ``bench/test_vision.py``).
+``tests/common/test_subpixel.py`` checks it against the numpy formulation.
+
+The masks of the method are morphology with square kernels, which this pass
+reads off two chessboard distances instead: ``d0``, from a pixel of the filled
+contact to the nearest pixel outside it, and ``d1``, from a pixel outside to
+the nearest contact pixel (0 on the other side; no pixel beyond the crop
+counts, as for OpenCV's default erode and dilate borders). With b the band's
+half-width, erode by a (2r + 1) square keeps d0 > r and dilate keeps d1 <= r:
+
+    interior   d0 > b                 band        d0 <= b and d1 <= b
+    inner ring b < d0 <= b + 2        outer ring  b < d1 <= b + 2
+    inside     d0 > 1                 dot zone    within 2 of a hole, and inside
+
+Compiled at import for the one signature used (about 2 s the first time; the
+machine code is cached beside this file, or in ``NUMBA_CACHE_DIR``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = ["FIT_FAILED", "measure"]
+
+#: ``measure``'s first value when a grey-level plane has too few pixels to fit
+FIT_FAILED = 1.0
+_FAR = 1 << 14  # farther than any crop
+
+
+@njit("void(int32[:, ::1], int32[:, ::1])", cache=True, nogil=True)
+def _chessboard(d0: np.ndarray, d1: np.ndarray) -> None:  # pragma: no cover - compiled
+    """In place, over both arrays: each non-zero entry becomes its chessboard distance
+    to the nearest zero. Two passes of the 8-neighbour chamfer with unit steps, which
+    is exact for this metric. The outermost rows and columns are a border, left as
+    they are (set them far: no zero lies beyond the crop)."""
+    ch, cw = d0.shape
+    for y in range(1, ch - 1):
+        for x in range(1, cw - 1):
+            a = min(d0[y, x - 1], d0[y - 1, x - 1], d0[y - 1, x], d0[y - 1, x + 1]) + 1
+            if a < d0[y, x]:
+                d0[y, x] = a
+            b = min(d1[y, x - 1], d1[y - 1, x - 1], d1[y - 1, x], d1[y - 1, x + 1]) + 1
+            if b < d1[y, x]:
+                d1[y, x] = b
+    for y in range(ch - 2, 0, -1):
+        for x in range(cw - 2, 0, -1):
+            a = min(d0[y, x + 1], d0[y + 1, x + 1], d0[y + 1, x], d0[y + 1, x - 1]) + 1
+            if a < d0[y, x]:
+                d0[y, x] = a
+            b = min(d1[y, x + 1], d1[y + 1, x + 1], d1[y + 1, x], d1[y + 1, x - 1]) + 1
+            if b < d1[y, x]:
+                d1[y, x] = b
+
+
+@njit(
+    "float64[::1](float32[:, ::1], uint8[:, ::1], uint8[:, ::1], int64, int64, int64, "
+    "int64, int64, int64, int64, float64, float64, int64, float64, int64)",
+    cache=True,
+    nogil=True,
+)
+def measure(  # pragma: no cover - compiled
+    g: np.ndarray,
+    filled: np.ndarray,
+    holes: np.ndarray,
+    ox: int,
+    oy: int,
+    band: int,
+    hx: int,
+    hy: int,
+    hw: int,
+    hh: int,
+    dot_x: float,
+    dot_y: float,
+    pad: int,
+    aperture_extra_px: float,
+    iterations: int,
+) -> np.ndarray:
+    """The sub-pixel measurement over a crop C (all positions in C's pixels).
+
+    Args:
+        g: the crop's grey levels, float32 (ch, cw).
+        filled, holes: the contact with its holes filled, and the holes, 0/1 over
+            the contact's box, which lies at (ox, oy) in C.
+        band: the edge band's half-width, px.
+        hx, hy, hw, hh: the dot's hole box; dot_x, dot_y: its centroid (the start).
+        pad, aperture_extra_px, iterations: the dot's window margin, its round
+            aperture's radius beyond the hole's half-size, and the re-centrings.
+
+    Returns:
+        float64[16]: status (0, or FIT_FAILED and the rest undefined), the contact
+        plane (c0, cx, cy), the background plane (c0, cx, cy), S1..S4, the sums
+        of coverage times x and times y, the dot (x, y), and the lowest
+        contact-minus-background span at C's corners.
+    """
+    out = np.zeros(16)
+    ch, cw = g.shape
+    bh, bw = filled.shape
+    # with a border of one far pixel all round, so the passes need no bounds checks
+    e0 = np.full((ch + 2, cw + 2), _FAR, np.int32)
+    e1 = np.full((ch + 2, cw + 2), _FAR, np.int32)
+    e0[1:-1, 1:-1] = 0
+    for y in range(bh):
+        for x in range(bw):
+            if filled[y, x] != 0:
+                e0[y + oy + 1, x + ox + 1] = _FAR
+                e1[y + oy + 1, x + ox + 1] = 0
+    _chessboard(e0, e1)
+    d0, d1 = e0[1:-1, 1:-1], e1[1:-1, 1:-1]
+
+    # the dot zone, over the hole's box grown by 2: counted as contact
+    zx0, zy0 = max(hx - 2, 0), max(hy - 2, 0)
+    zx1, zy1 = min(hx + hw + 2, cw), min(hy + hh + 2, ch)
+    zone = np.zeros((ch, cw), np.bool_)
+    for y in range(hy, hy + hh):
+        for x in range(hx, hx + hw):
+            if holes[y - oy, x - ox] != 0:
+                for yy in range(max(y - 2, zy0), min(y + 3, zy1)):
+                    for xx in range(max(x - 2, zx0), min(x + 3, zx1)):
+                        if d0[yy, xx] > 1:
+                            zone[yy, xx] = True
+
+    # least-squares planes I = c0 + c1 x + c2 y, about the means: the contact's on
+    # the inner ring without the dot zone, the background's on the outer ring
+    n_f = n_b = 0
+    sx_f = sy_f = sv_f = sx_b = sy_b = sv_b = 0.0
+    for y in range(ch):
+        for x in range(cw):
+            if band < d0[y, x] <= band + 2 and not zone[y, x]:
+                n_f += 1
+                sx_f += x
+                sy_f += y
+                sv_f += g[y, x]
+            elif band < d1[y, x] <= band + 2:
+                n_b += 1
+                sx_b += x
+                sy_b += y
+                sv_b += g[y, x]
+    if n_f < 10 or n_b < 10:
+        out[0] = FIT_FAILED
+        return out
+    mxf, myf, mvf = sx_f / n_f, sy_f / n_f, sv_f / n_f
+    mxb, myb, mvb = sx_b / n_b, sy_b / n_b, sv_b / n_b
+    fxx = fyy = fxy = fxv = fyv = bxx = byy = bxy = bxv = byv = 0.0
+    for y in range(ch):
+        for x in range(cw):
+            if band < d0[y, x] <= band + 2 and not zone[y, x]:
+                u, w, v = x - mxf, y - myf, g[y, x] - mvf
+                fxx += u * u
+                fyy += w * w
+                fxy += u * w
+                fxv += u * v
+                fyv += w * v
+            elif band < d1[y, x] <= band + 2:
+                u, w, v = x - mxb, y - myb, g[y, x] - mvb
+                bxx += u * u
+                byy += w * w
+                bxy += u * w
+                bxv += u * v
+                byv += w * v
+    det_f = fxx * fyy - fxy * fxy
+    det_b = bxx * byy - bxy * bxy
+    if det_f <= 1e-9 * max(fxx * fyy, 1.0) or det_b <= 1e-9 * max(bxx * byy, 1.0):
+        out[0] = FIT_FAILED
+        return out
+    f1 = (fyy * fxv - fxy * fyv) / det_f
+    f2 = (fxx * fyv - fxy * fxv) / det_f
+    f0 = mvf - f1 * mxf - f2 * myf
+    b1 = (byy * bxv - bxy * byv) / det_b
+    b2 = (bxx * byv - bxy * bxv) / det_b
+    b0 = mvb - b1 * mxb - b2 * myb
+    s0, s1, s2 = f0 - b0, f1 - b1, f2 - b2
+    lowest = min(s0, s0 + s1 * (cw - 1), s0 + s2 * (ch - 1), s0 + s1 * (cw - 1) + s2 * (ch - 1))
+
+    # the dot: centroid of the darkness below the contact plane around the hole
+    # (inside pixels only), then re-centred through a round aperture
+    wx0, wy0 = max(0, hx - pad), max(0, hy - pad)
+    wx1, wy1 = min(cw, hx + hw + pad), min(ch, hy + hh + pad)
+    dark = np.zeros((wy1 - wy0, wx1 - wx0))
+    total = mx = my = 0.0
+    for y in range(wy0, wy1):
+        for x in range(wx0, wx1):
+            if d0[y, x] > 1:
+                v = (f0 + f1 * x + f2 * y) - g[y, x]
+                dark[y - wy0, x - wx0] = v
+                total += v
+                mx += v * x
+                my += v * y
+    if total > 0:
+        dot_x, dot_y = mx / total, my / total
+        aperture_px = max(hw, hh) / 2.0 + aperture_extra_px
+        for _ in range(iterations):
+            total = mx = my = 0.0
+            for y in range(wy0, wy1):
+                for x in range(wx0, wx1):
+                    # a one-pixel ramp across the rim: the centroid moves smoothly
+                    r = np.sqrt((x - dot_x) ** 2 + (y - dot_y) ** 2)
+                    v = dark[y - wy0, x - wx0] * min(max(aperture_px + 0.5 - r, 0.0), 1.0)
+                    total += v
+                    mx += v * x
+                    my += v * y
+            if total <= 0:
+                break
+            dot_x, dot_y = mx / total, my / total
+
+    # coverage: 1 inside (and on the dot zone), (I - B) / (C - B) in the band; each
+    # pixel split by the lines through the dot in proportion (separable in x and y)
+    q1 = q2 = q3 = q4 = sum_x = sum_y = 0.0
+    for y in range(ch):
+        fd = min(max(y + 0.5 - dot_y, 0.0), 1.0)
+        row = right = row_x = 0.0
+        for x in range(cw):
+            if zone[y, x] or d0[y, x] > band:
+                c = 1.0
+            elif d1[y, x] <= band:
+                c = (g[y, x] - (b0 + b1 * x + b2 * y)) / (s0 + s1 * x + s2 * y)
+            else:
+                continue
+            row += c
+            right += c * min(max(x + 0.5 - dot_x, 0.0), 1.0)
+            row_x += c * x
+        left = row - right
+        q1 += (1.0 - fd) * right
+        q2 += (1.0 - fd) * left
+        q3 += fd * left
+        q4 += fd * right
+        sum_x += row_x
+        sum_y += row * y
+    out[1], out[2], out[3], out[4], out[5], out[6] = f0, f1, f2, b0, b1, b2
+    out[7], out[8], out[9], out[10] = q1, q2, q3, q4
+    out[11], out[12], out[13], out[14], out[15] = sum_x, sum_y, dot_x, dot_y, lowest
+    return out
