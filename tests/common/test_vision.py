@@ -225,7 +225,9 @@ def test_binary_counts_pixels_to_within_the_pixel(
     # delta is good to a fraction of a pixel, not to a hundredth.
     assert r * offset_of_eccentricity(ex) == pytest.approx(x * a, abs=0.8)
     assert r * offset_of_eccentricity(ey) == pytest.approx(y * a, abs=0.8)
-    assert r == pytest.approx(a, abs=0.15)
+    # The pixel count of a digital disc is off by its lattice-point error: centred on
+    # a pixel, a = 20..80 in steps of 0.05 px, up to 0.18 px of radius (at a = 21.95).
+    assert r == pytest.approx(a, abs=0.25)
     assert math.dist(target.dot_px, dot) < 0.35
 
 
