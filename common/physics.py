@@ -191,6 +191,8 @@ def offset_of_eccentricity(e: float) -> float:
     x = min(math.pi * e / 4.0, 0.999)  # the linear form (eq. 18) is the first guess
     for _ in range(60):
         f = eccentricity_of_offset(x) - e
+        if f == 0.0:
+            break  # exact: the bracket test below would take it for a bad step and bisect
         if f > 0:
             high = x
         else:
