@@ -417,16 +417,70 @@ def _check_field(spec: FieldSpec, value: object, lenient: bool) -> object:
     raise AssertionError(f"unknown kind {kind}")
 
 
+_Checker = typing.Callable[[object, bool], object]
+_CHECKERS: dict[type[Message], tuple[tuple[str, _Checker, bool], ...]] = {}
+_MISSING = object()
+
+
+def _checker(spec: FieldSpec) -> _Checker:
+    """``_check_field`` for one field, with a fast path for the plain Python value the
+    field usually holds (a float for a float, a list or tuple of floats for a vector);
+    anything else takes the general path, which says what is wrong."""
+    name, nan_ok, isfinite = spec.name, spec.nan_ok, math.isfinite
+
+    def general(value: object, lenient: bool) -> object:
+        return _check_field(spec, value, lenient)
+
+    if spec.kind == "float":
+        def check_float(value: object, lenient: bool) -> object:
+            if type(value) is float and (isfinite(value) or (nan_ok and value != value)):
+                return value
+            return _as_float(name, value, nan_ok, lenient)
+        return check_float
+    if spec.kind == "int":
+        def check_int(value: object, lenient: bool) -> object:
+            return value if type(value) is int else _as_int(name, value, lenient)
+        return check_int
+    if spec.kind in ("bool", "str", "bytes"):
+        plain = {"bool": bool, "str": str, "bytes": bytes}[spec.kind]
+
+        def check_plain(value: object, lenient: bool) -> object:
+            return value if type(value) is plain else general(value, lenient)
+        return check_plain
+    if spec.kind == "floats":
+        length = spec.length
+
+        def check_floats(value: object, lenient: bool) -> object:
+            if (
+                (type(value) is list or type(value) is tuple)
+                and len(value) == length
+                and all(type(x) is float and isfinite(x) for x in value)
+            ):
+                return tuple(value)
+            return general(value, lenient)
+        return check_floats
+    return general
+
+
+def _checkers_of(cls: type[Message]) -> tuple[tuple[str, _Checker, bool], ...]:
+    table = _CHECKERS.get(cls)
+    if table is None:
+        table = tuple((spec.name, _checker(spec), spec.nullable) for spec in fields_of(cls).values())
+        _CHECKERS[cls] = table
+    return table
+
+
 def _build(cls: type[M], values: dict[str, object], lenient: bool) -> M:
     """Check ``values`` (a wire map or a message's fields) against ``cls``; raises _Bad."""
     checked: dict[str, object] = {}
-    for spec in fields_of(cls).values():
-        if spec.name not in values:
-            if spec.nullable:
-                checked[spec.name] = None
+    for name, check, nullable in _checkers_of(cls):
+        value = values.get(name, _MISSING)
+        if value is None or value is _MISSING:
+            if nullable:
+                checked[name] = None
                 continue
-            raise _Bad(f"missing field {spec.name!r}")
-        checked[spec.name] = _check_field(spec, values[spec.name], lenient)
+            raise _Bad(f"missing field {name!r}" if value is _MISSING else f"field {name!r}: null")
+        checked[name] = check(value, lenient)
     version = checked.pop("v")
     if version != SCHEMA_VERSION:
         raise _Bad(f"schema version {version}, only {SCHEMA_VERSION} is supported")
@@ -448,17 +502,18 @@ def encode(msg: Message) -> bytes:
     frame whose data does not match its size), so a bad message fails where it is made.
     """
     cls = type(msg)
-    values: dict[str, object] = {"v": SCHEMA_VERSION}
-    for f in fields(cls):
-        values[f.name] = getattr(msg, f.name)
+    names = fields_of(cls).keys()  # "v" first, then the dataclass fields
+    values: dict[str, object] = {name: getattr(msg, name) for name in names if name != "v"}
+    values["v"] = SCHEMA_VERSION
     try:
         checked = _build(cls, values, lenient=True)
     except _Bad as err:
         raise MessageError(f"{cls.__name__}: {err}") from None
     wire: dict[str, object] = {"v": SCHEMA_VERSION}
-    for f in fields(cls):
-        value = getattr(checked, f.name)
-        wire[f.name] = list(value) if isinstance(value, tuple) else value
+    for name in names:
+        if name != "v":
+            value = getattr(checked, name)
+            wire[name] = list(value) if type(value) is tuple else value
     return typing.cast(bytes, msgpack.packb(wire, use_bin_type=True))
 
 
