@@ -463,15 +463,21 @@ def _checker(spec: FieldSpec) -> _Checker:
 
 
 def _checkers_of(cls: type[Message]) -> tuple[tuple[str, _Checker, bool], ...]:
+    """(name, checker, nullable) of each field of ``cls`` (``v`` not among them)."""
     table = _CHECKERS.get(cls)
     if table is None:
-        table = tuple((spec.name, _checker(spec), spec.nullable) for spec in fields_of(cls).values())
+        table = tuple(
+            (spec.name, _checker(spec), spec.nullable) for spec in fields_of(cls).values() if spec.name != "v"
+        )
         _CHECKERS[cls] = table
     return table
 
 
-def _build(cls: type[M], values: dict[str, object], lenient: bool) -> M:
-    """Check ``values`` (a wire map or a message's fields) against ``cls``; raises _Bad."""
+_VERSION = FieldSpec("v", "int")
+
+
+def _checked(cls: type[Message], values: dict[str, object], lenient: bool) -> dict[str, object]:
+    """The fields of ``cls`` in ``values``, checked (``v`` is not looked at); raises _Bad."""
     checked: dict[str, object] = {}
     for name, check, nullable in _checkers_of(cls):
         value = values.get(name, _MISSING)
@@ -481,13 +487,20 @@ def _build(cls: type[M], values: dict[str, object], lenient: bool) -> M:
                 continue
             raise _Bad(f"missing field {name!r}" if value is _MISSING else f"field {name!r}: null")
         checked[name] = check(value, lenient)
-    version = checked.pop("v")
-    if version != SCHEMA_VERSION:
-        raise _Bad(f"schema version {version}, only {SCHEMA_VERSION} is supported")
     for name in ("seq", "stamp_ns"):
         if typing.cast(int, checked[name]) < 0:
             raise _Bad(f"field {name!r}: negative")
-    msg = cls(**checked)  # type: ignore[arg-type]  # keys are exactly the dataclass fields
+    return checked
+
+
+def _build(cls: type[M], values: dict[str, object]) -> M:
+    """The message of a wire map: ``v`` first, then the fields; raises _Bad."""
+    if "v" not in values:
+        raise _Bad("missing field 'v'")
+    version = _check_field(_VERSION, values["v"], False)
+    if version != SCHEMA_VERSION:
+        raise _Bad(f"schema version {version}, only {SCHEMA_VERSION} is supported")
+    msg = cls(**_checked(cls, values, lenient=False))  # type: ignore[arg-type]  # keys are exactly the fields
     reason = msg._check()
     if reason is not None:
         raise _Bad(reason)
@@ -502,19 +515,19 @@ def encode(msg: Message) -> bytes:
     frame whose data does not match its size), so a bad message fails where it is made.
     """
     cls = type(msg)
-    names = fields_of(cls).keys()  # "v" first, then the dataclass fields
-    values: dict[str, object] = {name: getattr(msg, name) for name in names if name != "v"}
-    values["v"] = SCHEMA_VERSION
+    fields_now = vars(msg)
     try:
-        checked = _build(cls, values, lenient=True)
+        checked = _checked(cls, fields_now, lenient=True)
+        # the cross-field rule on the values as decode will see them: the message
+        # itself when every check returned its own value (plain Python values do)
+        same = all(value is fields_now[name] for name, value in checked.items())
+        reason = (msg if same else cls(**checked))._check()  # type: ignore[arg-type]
+        if reason is not None:
+            raise _Bad(reason)
     except _Bad as err:
         raise MessageError(f"{cls.__name__}: {err}") from None
-    wire: dict[str, object] = {"v": SCHEMA_VERSION}
-    for name in names:
-        if name != "v":
-            value = getattr(checked, name)
-            wire[name] = list(value) if type(value) is tuple else value
-    return typing.cast(bytes, msgpack.packb(wire, use_bin_type=True))
+    # tuples go out as msgpack arrays, as lists would
+    return typing.cast(bytes, msgpack.packb({"v": SCHEMA_VERSION, **checked}, use_bin_type=True))
 
 
 def decode(payload: bytes, cls: type[M]) -> M:
@@ -536,6 +549,6 @@ def decode(payload: bytes, cls: type[M]) -> M:
         raise MessageError(f"{name}: not a map but {_type_name(obj)}")
     values = {k: v for k, v in obj.items() if isinstance(k, str)}
     try:
-        return _build(cls, values, lenient=False)
+        return _build(cls, values)
     except _Bad as err:
         raise MessageError(f"{name}: {err}") from None

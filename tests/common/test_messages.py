@@ -143,6 +143,10 @@ def test_encode_refuses_what_decode_would_reject() -> None:
         encode(Wrench(force_n=(NAN, 0, 0), torque_nm=(0, 0, 0), status=0, valid=True))
     with pytest.raises(MessageError, match="data has 3 bytes"):
         encode(Frame(width=2, height=2, data=b"abc"))
+    # the cross-field rule, on plain values and on numpy ones (which encode converts)
+    for nan in (NAN, np.float64(NAN)):
+        with pytest.raises(MessageError, match="'phi': NaN in a valid estimate"):
+            encode(dataclasses.replace(sample_of(SlipEstimate), valid=True, phi=nan))
 
 
 # ---------------------------------------------------------------------------- rejections
