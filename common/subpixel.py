@@ -45,21 +45,22 @@ def _chessboard(d0: np.ndarray, d1: np.ndarray) -> None:  # pragma: no cover - c
     they are (set them far: no zero lies beyond the crop)."""
     ch, cw = d0.shape
     for y in range(1, ch - 1):
+        # row views, and the pixel to the left carried in a local: half the loads
+        up0, row0, up1, row1 = d0[y - 1], d0[y], d1[y - 1], d1[y]
+        left0, left1 = row0[0], row1[0]
         for x in range(1, cw - 1):
-            a = min(d0[y, x - 1], d0[y - 1, x - 1], d0[y - 1, x], d0[y - 1, x + 1]) + 1
-            if a < d0[y, x]:
-                d0[y, x] = a
-            b = min(d1[y, x - 1], d1[y - 1, x - 1], d1[y - 1, x], d1[y - 1, x + 1]) + 1
-            if b < d1[y, x]:
-                d1[y, x] = b
+            left0 = min(row0[x], min(min(left0, up0[x - 1]), min(up0[x], up0[x + 1])) + 1)
+            row0[x] = left0
+            left1 = min(row1[x], min(min(left1, up1[x - 1]), min(up1[x], up1[x + 1])) + 1)
+            row1[x] = left1
     for y in range(ch - 2, 0, -1):
+        down0, row0, down1, row1 = d0[y + 1], d0[y], d1[y + 1], d1[y]
+        right0, right1 = row0[cw - 1], row1[cw - 1]
         for x in range(cw - 2, 0, -1):
-            a = min(d0[y, x + 1], d0[y + 1, x + 1], d0[y + 1, x], d0[y + 1, x - 1]) + 1
-            if a < d0[y, x]:
-                d0[y, x] = a
-            b = min(d1[y, x + 1], d1[y + 1, x + 1], d1[y + 1, x], d1[y + 1, x - 1]) + 1
-            if b < d1[y, x]:
-                d1[y, x] = b
+            right0 = min(row0[x], min(min(right0, down0[x + 1]), min(down0[x], down0[x - 1])) + 1)
+            row0[x] = right0
+            right1 = min(row1[x], min(min(right1, down1[x + 1]), min(down1[x], down1[x - 1])) + 1)
+            row1[x] = right1
 
 
 @njit(
@@ -129,44 +130,51 @@ def measure(  # pragma: no cover - compiled
                         if d0[yy, xx] > 1:
                             zone[yy, xx] = True
 
-    # least-squares planes I = c0 + c1 x + c2 y, about the means: the contact's on
-    # the inner ring without the dot zone, the background's on the outer ring
+    # least-squares planes I = c0 + c1 x + c2 y: the contact's on the inner ring
+    # without the dot zone, the background's on the outer ring. One pass of sums
+    # about the crop's centre (well conditioned: |x|, |y| < 100), then the moments
+    # about the means.
+    xc, yc = 0.5 * (cw - 1), 0.5 * (ch - 1)
     n_f = n_b = 0
-    sx_f = sy_f = sv_f = sx_b = sy_b = sv_b = 0.0
+    fx = fy = fv = fxx = fyy = fxy = fxv = fyv = 0.0
+    bx = by = bv = bxx = byy = bxy = bxv = byv = 0.0
     for y in range(ch):
+        row0, row1, grow, zrow = d0[y], d1[y], g[y], zone[y]
+        w = y - yc
         for x in range(cw):
-            if band < d0[y, x] <= band + 2 and not zone[y, x]:
+            a, b = row0[x], row1[x]
+            if band < a <= band + 2 and not zrow[x]:
+                u, v = x - xc, np.float64(grow[x])
                 n_f += 1
-                sx_f += x
-                sy_f += y
-                sv_f += g[y, x]
-            elif band < d1[y, x] <= band + 2:
-                n_b += 1
-                sx_b += x
-                sy_b += y
-                sv_b += g[y, x]
-    if n_f < 10 or n_b < 10:
-        out[0] = FIT_FAILED
-        return out
-    mxf, myf, mvf = sx_f / n_f, sy_f / n_f, sv_f / n_f
-    mxb, myb, mvb = sx_b / n_b, sy_b / n_b, sv_b / n_b
-    fxx = fyy = fxy = fxv = fyv = bxx = byy = bxy = bxv = byv = 0.0
-    for y in range(ch):
-        for x in range(cw):
-            if band < d0[y, x] <= band + 2 and not zone[y, x]:
-                u, w, v = x - mxf, y - myf, g[y, x] - mvf
+                fx += u
+                fy += w
+                fv += v
                 fxx += u * u
                 fyy += w * w
                 fxy += u * w
                 fxv += u * v
                 fyv += w * v
-            elif band < d1[y, x] <= band + 2:
-                u, w, v = x - mxb, y - myb, g[y, x] - mvb
+            elif band < b <= band + 2:
+                u, v = x - xc, np.float64(grow[x])
+                n_b += 1
+                bx += u
+                by += w
+                bv += v
                 bxx += u * u
                 byy += w * w
                 bxy += u * w
                 bxv += u * v
                 byv += w * v
+    if n_f < 10 or n_b < 10:
+        out[0] = FIT_FAILED
+        return out
+    # moments about the means
+    fxx, fyy, fxy = fxx - fx * fx / n_f, fyy - fy * fy / n_f, fxy - fx * fy / n_f
+    fxv, fyv = fxv - fx * fv / n_f, fyv - fy * fv / n_f
+    bxx, byy, bxy = bxx - bx * bx / n_b, byy - by * by / n_b, bxy - bx * by / n_b
+    bxv, byv = bxv - bx * bv / n_b, byv - by * bv / n_b
+    mxf, myf, mvf = fx / n_f + xc, fy / n_f + yc, fv / n_f
+    mxb, myb, mvb = bx / n_b + xc, by / n_b + yc, bv / n_b
     det_f = fxx * fyy - fxy * fxy
     det_b = bxx * byy - bxy * bxy
     if det_f <= 1e-9 * max(fxx * fyy, 1.0) or det_b <= 1e-9 * max(bxx * byy, 1.0):
@@ -217,12 +225,14 @@ def measure(  # pragma: no cover - compiled
     q1 = q2 = q3 = q4 = sum_x = sum_y = 0.0
     for y in range(ch):
         fd = min(max(y + 0.5 - dot_y, 0.0), 1.0)
+        row0, row1, grow, zrow = d0[y], d1[y], g[y], zone[y]
+        b_row, s_row = b0 + b2 * y, s0 + s2 * y
         row = right = row_x = 0.0
         for x in range(cw):
-            if zone[y, x] or d0[y, x] > band:
+            if zrow[x] or row0[x] > band:
                 c = 1.0
-            elif d1[y, x] <= band:
-                c = (g[y, x] - (b0 + b1 * x + b2 * y)) / (s0 + s1 * x + s2 * y)
+            elif row1[x] <= band:
+                c = (grow[x] - (b_row + b1 * x)) / (s_row + s1 * x)
             else:
                 continue
             row += c
