@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import faulthandler
+import gc
 import heapq
 import itertools
 import logging
@@ -394,6 +395,7 @@ class ZenohRuntime(_BaseRuntime):
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list[Any] = []
         self._encoding = zenoh.Encoding(MSGPACK)
+        self._gc_thresholds: tuple[int, int, int] | None = None  # see collect_garbage_when_idle
 
     # -- lifecycle
 
@@ -464,6 +466,35 @@ class ZenohRuntime(_BaseRuntime):
     def call_soon(self, fn: Callable[[], None]) -> None:
         self._enqueue(self._guard, "call_soon", fn)
 
+    def collect_garbage_when_idle(self) -> None:
+        """Run Python's cyclic garbage collector only between work items, when the queue
+        is empty (for a process whose one job is this service: ``run_service``).
+
+        Left to itself the collector runs when allocations pass a threshold, which the
+        work of a frame (the analysis, the messages) often does: measured in the
+        estimator, about one collection a second, 0.05 to 0.6 ms each, several of them
+        in the middle of a frame. What start-up built (the imports; numba's compiler
+        alone is some 100,000 objects) lives as long as the process, so it is frozen
+        out of the collector's generations first. The thresholds stay Python's; a queue
+        that never empties still gets a collection at ten times the first one.
+        """
+        gc.collect()
+        gc.freeze()
+        self._gc_thresholds = gc.get_threshold()
+        gc.disable()
+
+    def _collect_if_due(self, idle: bool) -> None:
+        thresholds = self._gc_thresholds
+        if thresholds is None:
+            return
+        counts = gc.get_count()
+        if not idle and counts[0] < 10 * thresholds[0]:
+            return
+        for generation in (2, 1, 0):  # the oldest that is due, as Python picks it
+            if counts[generation] > thresholds[generation]:
+                gc.collect(generation)
+                return
+
     def request_stop(self, exit_code: int = 0) -> None:
         super().request_stop(exit_code)
         with self._cond:
@@ -478,6 +509,7 @@ class ZenohRuntime(_BaseRuntime):
             self._token = session.liveliness().declare_token(keys.alive_key(self.rig, self.service))
         while not self._stop_requested:
             work: tuple[Callable[..., None], tuple[Any, ...]] | None = None
+            self._collect_if_due(idle=not self._queue)  # a peek: work that just came waits
             with self._cond:
                 now = time.monotonic_ns()
                 # A message that arrived before the next timer was due runs first: a
@@ -620,6 +652,7 @@ def run_service(service: Service, args: argparse.Namespace, name: str | None = N
         rt.open()
         try:
             service.attach(rt)
+            rt.collect_garbage_when_idle()
             code = rt.run()
         except Exception:
             log.exception("%s failed", service_name)
@@ -636,6 +669,7 @@ def run_service(service: Service, args: argparse.Namespace, name: str | None = N
     finally:
         rt.close()
         held.close()
+        gc.enable()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     log.info("%s stopped (exit %s)", service_name, code)

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import signal
 import threading
 import time
+import weakref
 
 import msgpack
 import pytest
@@ -102,6 +104,40 @@ def test_work_that_arrived_before_a_timer_was_due_runs_first() -> None:
         rt.call_soon(rt.request_stop)
         assert rt.run() == 0
     assert order == ["message", "timer", "timer-2", "message-2"]
+
+
+class _Node:
+    other: object = None
+
+
+def test_garbage_is_collected_between_work_items_not_during_them() -> None:
+    """``collect_garbage_when_idle``: a work item that allocates past the collector's
+    threshold is not interrupted by a collection; the loop collects once it is done."""
+    collected: list[str] = []
+    seen_during: list[bool] = []
+    kept: list[object] = []  # what survives a work item is what drives the collector
+
+    def make_garbage() -> None:
+        node = _Node()
+        node.other = node  # a cycle: only the collector frees it
+        weakref.finalize(node, collected.append, "cycle")
+        del node
+        kept.extend([] for _ in range(3 * gc.get_threshold()[0]))  # past the threshold
+        seen_during.append(bool(collected))
+
+    with ZenohRuntime("solo", "rigsolo", loopback_config(), status_period_s=None) as rt:
+        rt.collect_garbage_when_idle()
+        try:
+            assert not gc.isenabled() and gc.get_freeze_count() > 0
+            rt.call_soon(make_garbage)
+            rt.every(0.005, lambda: rt.request_stop() if collected else None)
+            rt.call_later(5.0, lambda: rt.request_stop(9))  # should the collection never come
+            assert rt.run() == 0  # stopped by the timer that saw the cycle collected
+        finally:
+            gc.enable()
+            gc.unfreeze()
+    assert seen_during == [False]  # with the collector left on, the allocations collect it
+    assert collected == ["cycle"]
 
 
 def test_run_returns_the_exit_code_given_to_request_stop() -> None:
