@@ -185,24 +185,17 @@ class _Run:
 def _pipeline(manager: ProcessManager, endpoint: str, fps: float, wrench_hz: float, config: str, tmp: Path) -> _Run:
     rig = f"b{uuid.uuid4().hex[:10]}"
     count = int(DURATION_S[fps] * fps)
-    lock = threading.Lock()
-    slip_stamps: dict[int, int] = {}  # stamp -> frame_seq
-    slip_latency: list[int] = []
-    commands: list[tuple[int, int]] = []  # (recv_ns, cause_stamp_ns)
+    # The callbacks only note the time and keep the bytes (decoded after the run): this
+    # process shares the two cores with the pipeline, and decoding here would compete
+    # with the controller for a CPU just when the estimate it decodes too comes out.
+    slips: list[tuple[int, bytes]] = []  # (recv_ns, SlipEstimate payload)
+    commands_raw: list[tuple[int, bytes]] = []  # (recv_ns, CurrentCommand payload)
 
     def on_slip(sample: zenoh.Sample) -> None:
-        recv_ns = time.time_ns()
-        s = decode(sample.payload.to_bytes(), SlipEstimate)
-        with lock:
-            slip_stamps[s.stamp_ns] = s.frame_seq
-            if s.frame_seq >= WARMUP_FRAMES:
-                slip_latency.append(recv_ns - s.stamp_ns)
+        slips.append((time.time_ns(), sample.payload.to_bytes()))  # list.append: atomic
 
     def on_cmd(sample: zenoh.Sample) -> None:
-        recv_ns = time.time_ns()
-        c = decode(sample.payload.to_bytes(), CurrentCommand)
-        with lock:
-            commands.append((recv_ns, c.cause_stamp_ns))
+        commands_raw.append((time.time_ns(), sample.payload.to_bytes()))
 
     def alive() -> set[str]:
         got = set()
@@ -227,14 +220,21 @@ def _pipeline(manager: ProcessManager, endpoint: str, fps: float, wrench_hz: flo
                    what="services alive")
         frames = _publisher(manager, "frames", rig, endpoint, fps, count, config)
         assert frames.wait(DURATION_S[fps] + 30) == 0, frames.output()
-        wait_until(lambda: len(slip_stamps) >= count - 1, 10.0, what="an estimate per frame")
+        wait_until(lambda: len(slips) >= count - 1, 10.0, what="an estimate per frame")
         time.sleep(0.2)  # the commands of the last estimates
         for p in procs:
             assert p.stop(signal.SIGINT) == 0, p.output()
         for s in subs:
             s.undeclare()
-    with lock:
-        received = [recv - cause for recv, cause in commands if slip_stamps.get(cause, -1) >= WARMUP_FRAMES]
+    slip_stamps: dict[int, int] = {}  # stamp -> frame_seq
+    slip_latency: list[int] = []
+    for recv_ns, payload in slips:
+        e = decode(payload, SlipEstimate)
+        slip_stamps[e.stamp_ns] = e.frame_seq
+        if e.frame_seq >= WARMUP_FRAMES:
+            slip_latency.append(recv_ns - e.stamp_ns)
+    commands = [(recv_ns, decode(payload, CurrentCommand).cause_stamp_ns) for recv_ns, payload in commands_raw]
+    received = [recv - cause for recv, cause in commands if slip_stamps.get(cause, -1) >= WARMUP_FRAMES]
     published = []
     for line in published_log.read_text().splitlines():
         t_ns, payload = line.split()
