@@ -5,9 +5,10 @@ holes filled); what follows, for the sub-pixel method, is a pass over the crop
 around it: the edge band, the two grey-level planes, the coverage, the dot's
 centroid and the quadrant split (see the ``common.vision`` docstring for the
 method). Written as numpy, that pass was some forty array operations of a few
-microseconds each; here it is one compiled call, which does the same arithmetic
-in float64 and takes about half the time (a third when the caches are cold, as
-they are for a frame that arrives after 33 ms of idle; ``bench/test_vision.py``).
+microseconds each, about 0.22 ms at 320x240; here it is one compiled call of
+about 0.08 ms, in float64 throughout (``bench/test_vision.py`` times the whole
+analysis). A frame that comes after 33 ms of idle finds cold caches, and one
+call suffers less from that than forty.
 ``tests/common/test_subpixel.py`` checks it against the numpy formulation.
 
 The masks of the method are morphology with square kernels, which this pass
