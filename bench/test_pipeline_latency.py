@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import signal
 import struct
 import sys
@@ -142,6 +143,21 @@ def main(argv: list[str]) -> int:
 # ---------------------------------------------------------------------------- the benchmark
 
 
+@contextlib.contextmanager
+def _quiet_collector():
+    """This process's garbage collector held off while it measures: a full collection
+    of pytest's objects (about 43,000 here) takes about 11 ms of one of the two cores
+    the pipeline runs on. The few objects a run makes are collected after it."""
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.enable()
+        gc.unfreeze()
+
+
 def _p50_p99_ms(latencies_ns: list[int]) -> tuple[float, float]:
     arr = np.asarray(latencies_ns, dtype=np.float64) / 1e6
     return float(np.percentile(arr, 50)), float(np.percentile(arr, 99))
@@ -165,7 +181,7 @@ def _bare(manager: ProcessManager, endpoint: str, fps: float, config: str) -> li
             with lock:
                 latencies.append(recv_ns - sent_ns)
 
-    with zenoh.open(zenoh_config(connect=[endpoint])) as session:
+    with _quiet_collector(), zenoh.open(zenoh_config(connect=[endpoint])) as session:
         sub = session.declare_subscriber(keys.full_key(rig, "bench/bare"), on_sample)
         proc = _publisher(manager, "bare", rig, endpoint, fps, count, config)
         assert proc.wait(DURATION_S[fps] + 30) == 0, proc.output()
@@ -206,7 +222,7 @@ def _pipeline(manager: ProcessManager, endpoint: str, fps: float, wrench_hz: flo
 
     common = ["--rig", rig, "--connect", endpoint, "--log-level", "WARNING"]
     published_log = tmp / f"published-{rig}.txt"
-    with zenoh.open(loopback_config(connect=[endpoint])) as session:
+    with _quiet_collector(), zenoh.open(loopback_config(connect=[endpoint])) as session:
         subs = [session.declare_subscriber(keys.full_key(rig, keys.SLIP), on_slip),
                 session.declare_subscriber(keys.full_key(rig, keys.CURRENT_CMD), on_cmd)]
         estimator_flags, controller_flags = CONFIGS[config]
