@@ -64,6 +64,25 @@ def _chessboard(d0: np.ndarray, d1: np.ndarray) -> None:  # pragma: no cover - c
             row1[x] = right1
 
 
+@njit("UniTuple(float64, 4)(float64[::1], float64, float64)", cache=True, nogil=True)
+def _plane(sums: np.ndarray, xc: float, yc: float) -> tuple[float, float, float, float]:  # pragma: no cover
+    """The plane I = c0 + c1 x + c2 y from ``measure``'s sums about (xc, yc): (c0, c1,
+    c2, 1.0), or a last value of 0.0 with fewer than 10 pixels or a degenerate layout."""
+    n = sums[0]
+    if n < 10:
+        return 0.0, 0.0, 0.0, 0.0
+    sx, sy, sv = sums[1], sums[2], sums[3]
+    # moments about the means
+    sxx, syy, sxy = sums[4] - sx * sx / n, sums[5] - sy * sy / n, sums[6] - sx * sy / n
+    sxv, syv = sums[7] - sx * sv / n, sums[8] - sy * sv / n
+    det = sxx * syy - sxy * sxy
+    if det <= 1e-9 * max(sxx * syy, 1.0):
+        return 0.0, 0.0, 0.0, 0.0
+    c1 = (syy * sxv - sxy * syv) / det
+    c2 = (sxx * syv - sxy * sxv) / det
+    return sv / n - c1 * (sx / n + xc) - c2 * (sy / n + yc), c1, c2, 1.0
+
+
 @njit(
     "float64[::1](float32[:, ::1], uint8[:, ::1], uint8[:, ::1], int64, int64, int64, "
     "int64, int64, int64, int64, float64, float64, int64, float64, int64)",
@@ -136,57 +155,33 @@ def measure(  # pragma: no cover - compiled
     # about the crop's centre (well conditioned: |x|, |y| < 100), then the moments
     # about the means.
     xc, yc = 0.5 * (cw - 1), 0.5 * (ch - 1)
-    n_f = n_b = 0
-    fx = fy = fv = fxx = fyy = fxy = fxv = fyv = 0.0
-    bx = by = bv = bxx = byy = bxy = bxv = byv = 0.0
+    sums = np.zeros((2, 9))  # per plane (0 contact, 1 background): n, x, y, v, xx, yy, xy, xv, yv
     for y in range(ch):
         row0, row1, grow, zrow = d0[y], d1[y], g[y], zone[y]
         w = y - yc
         for x in range(cw):
-            a, b = row0[x], row1[x]
-            if band < a <= band + 2 and not zrow[x]:
-                u, v = x - xc, np.float64(grow[x])
-                n_f += 1
-                fx += u
-                fy += w
-                fv += v
-                fxx += u * u
-                fyy += w * w
-                fxy += u * w
-                fxv += u * v
-                fyv += w * v
-            elif band < b <= band + 2:
-                u, v = x - xc, np.float64(grow[x])
-                n_b += 1
-                bx += u
-                by += w
-                bv += v
-                bxx += u * u
-                byy += w * w
-                bxy += u * w
-                bxv += u * v
-                byv += w * v
-    if n_f < 10 or n_b < 10:
+            if band < row0[x] <= band + 2 and not zrow[x]:
+                k = 0
+            elif band < row1[x] <= band + 2:
+                k = 1
+            else:
+                continue
+            u, v = x - xc, np.float64(grow[x])
+            acc = sums[k]
+            acc[0] += 1.0
+            acc[1] += u
+            acc[2] += w
+            acc[3] += v
+            acc[4] += u * u
+            acc[5] += w * w
+            acc[6] += u * w
+            acc[7] += u * v
+            acc[8] += w * v
+    f0, f1, f2, f_ok = _plane(sums[0], xc, yc)
+    b0, b1, b2, b_ok = _plane(sums[1], xc, yc)
+    if not (f_ok and b_ok):
         out[0] = FIT_FAILED
         return out
-    # moments about the means
-    fxx, fyy, fxy = fxx - fx * fx / n_f, fyy - fy * fy / n_f, fxy - fx * fy / n_f
-    fxv, fyv = fxv - fx * fv / n_f, fyv - fy * fv / n_f
-    bxx, byy, bxy = bxx - bx * bx / n_b, byy - by * by / n_b, bxy - bx * by / n_b
-    bxv, byv = bxv - bx * bv / n_b, byv - by * bv / n_b
-    mxf, myf, mvf = fx / n_f + xc, fy / n_f + yc, fv / n_f
-    mxb, myb, mvb = bx / n_b + xc, by / n_b + yc, bv / n_b
-    det_f = fxx * fyy - fxy * fxy
-    det_b = bxx * byy - bxy * bxy
-    if det_f <= 1e-9 * max(fxx * fyy, 1.0) or det_b <= 1e-9 * max(bxx * byy, 1.0):
-        out[0] = FIT_FAILED
-        return out
-    f1 = (fyy * fxv - fxy * fyv) / det_f
-    f2 = (fxx * fyv - fxy * fxv) / det_f
-    f0 = mvf - f1 * mxf - f2 * myf
-    b1 = (byy * bxv - bxy * byv) / det_b
-    b2 = (bxx * byv - bxy * bxv) / det_b
-    b0 = mvb - b1 * mxb - b2 * myb
     s0, s1, s2 = f0 - b0, f1 - b1, f2 - b2
     lowest = min(s0, s0 + s1 * (cw - 1), s0 + s2 * (ch - 1), s0 + s1 * (cw - 1) + s2 * (ch - 1))
 
