@@ -473,9 +473,6 @@ def _checkers_of(cls: type[Message]) -> tuple[tuple[str, _Checker, bool], ...]:
     return table
 
 
-_VERSION = FieldSpec("v", "int")
-
-
 def _checked(cls: type[Message], values: dict[str, object], lenient: bool) -> dict[str, object]:
     """The fields of ``cls`` in ``values``, checked (``v`` is not looked at); raises _Bad."""
     checked: dict[str, object] = {}
@@ -497,7 +494,7 @@ def _build(cls: type[M], values: dict[str, object]) -> M:
     """The message of a wire map: ``v`` first, then the fields; raises _Bad."""
     if "v" not in values:
         raise _Bad("missing field 'v'")
-    version = _check_field(_VERSION, values["v"], False)
+    version = _check_field(fields_of(cls)["v"], values["v"], False)
     if version != SCHEMA_VERSION:
         raise _Bad(f"schema version {version}, only {SCHEMA_VERSION} is supported")
     msg = cls(**_checked(cls, values, lenient=False))  # type: ignore[arg-type]  # keys are exactly the fields

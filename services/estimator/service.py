@@ -226,9 +226,8 @@ class EstimatorService:
             # pixels of another image size are not comparable with the template's
             self._publish_invalid(msg.seq, msg.stamp_ns, "frame_size_changed")
             return
-        vision = self.settings.rig.vision
         try:
-            measurement = analyze_contact(image, threshold=self._threshold, method=vision.method)  # type: ignore[arg-type]
+            measurement = self._measure(image)
         except ContactImageError as err:
             self._publish_invalid(msg.seq, msg.stamp_ns, err.reason)
             return
@@ -253,6 +252,11 @@ class EstimatorService:
         assert self._prewarm is not None
         self._prewarm.arrived(arrived_ns)  # after the estimate is out: off the frame's path
 
+    def _measure(self, image: np.ndarray) -> ContactMeasurement:
+        """The contact in one frame, with the rig's threshold and method."""
+        method = self.settings.rig.vision.method
+        return analyze_contact(image, threshold=self._threshold, method=method)  # type: ignore[arg-type]
+
     # ------------------------------------------------------------------ prewarm
     def prewarm(self) -> None:
         """Run the newest frame's path again, from its pixels to the encoded estimate,
@@ -263,9 +267,8 @@ class EstimatorService:
         if frame is None or template is None:
             return
         assert self.rt is not None
-        vision = self.settings.rig.vision
         try:
-            m = analyze_contact(frame.image(), threshold=self._threshold, method=vision.method)  # type: ignore[arg-type]
+            m = self._measure(frame.image())
         except ContactImageError:
             return
         p = _Pending(frame.seq, self.rt.now_ns(), 0, m, template.eccentricity(m), None)
