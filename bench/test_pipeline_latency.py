@@ -237,7 +237,9 @@ def _pipeline(manager: ProcessManager, endpoint: str, fps: float, wrench_hz: flo
         frames = _publisher(manager, "frames", rig, endpoint, fps, count, config)
         assert frames.wait(DURATION_S[fps] + 30) == 0, frames.output()
         wait_until(lambda: len(slips) >= count - 1, 10.0, what="an estimate per frame")
-        time.sleep(0.2)  # the commands of the last estimates
+        last_stamp = decode(slips[-1][1], SlipEstimate).stamp_ns  # the controller answers each
+        wait_until(lambda: any(decode(c, CurrentCommand).cause_stamp_ns == last_stamp for _, c in commands_raw[-20:]),
+                   5.0, what="the command of the last estimate")
         for p in procs:
             assert p.stop(signal.SIGINT) == 0, p.output()
         for s in subs:
