@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import math
 import struct
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from services.force import netcanoem as table
@@ -291,14 +292,26 @@ def test_fuzz_matrix_row_round_trip(row: tuple[float, ...]) -> None:
     assert protocol.decode_matrix_row([bytes(m.data) for m in replies]) == row
 
 
+def _nan_or(value: object) -> object:
+    return "nan" if isinstance(value, float) and math.isnan(value) else value
+
+
 @given(data=st.binary(max_size=8), index=st.sampled_from(list(table.COMMANDS)))
+@example(data=b"\x7f\x80\x00\x01\x00\x00\x00\x00", index=Opcode.READ_MATRIX)  # a signalling NaN
 def test_fuzz_decoders_raise_only_protocol_error(data: bytes, index: int) -> None:
     command = table.COMMANDS[index]
     for reply in range(len(command.reply_formats)):
         expected = struct.calcsize(command.reply_formats[reply])
         if len(data) == expected:
             values = protocol.decode_reply(command, reply, data)
-            assert struct.pack(command.reply_formats[reply], *values) == data
+            repacked = struct.pack(command.reply_formats[reply], *values)
+            if any(isinstance(v, float) and math.isnan(v) for v in values):
+                # a signalling float32 NaN comes back quiet (Python's floats are doubles):
+                # the same values, NaN where NaN was, not the same bytes
+                again = protocol.decode_reply(command, reply, repacked)
+                assert [_nan_or(v) for v in again] == [_nan_or(v) for v in values]
+            else:
+                assert repacked == data
         else:
             with pytest.raises(ProtocolError):
                 protocol.decode_reply(command, reply, data)
