@@ -26,7 +26,9 @@ In the same run, a bare zenoh publisher process (this file, ``bare``) puts 76,80
 payloads (the frame's bytes, send time in the first 8) at the same rate to a bare
 subscriber here: the floor a frame costs to move at all; for ``tuned`` with this
 process holding the same CPU latency request. Prints p50 and p99 of each, and the
-ratio of the published latency to the bare one, at 30 and 200 fps.
+ratio of the published latency to the bare one, at 30 and 200 fps, and at 30 fps
+whether the published p99 is under the 2 ms target (printed, not asserted: it
+moves with the machine's noise).
 
 Run: ``make bench`` or ``.venv/bin/python -m pytest -s -m bench bench/test_pipeline_latency.py``.
 """
@@ -67,6 +69,7 @@ FRAME_BYTES = 320 * 240
 LOADED_K = case.NEUTRAL_FRAMES + 30  # one second into the ramp: phi 0.35
 DURATION_S = {30.0: 30.0, 200.0: 4.0}  # 870 and 770 frames, for a steadier p99
 WARMUP_FRAMES = case.NEUTRAL_FRAMES + 20
+TARGET_P99_MS = 2.0  # issue 3's target for the published latency at 30 fps
 PROBE = Path(__file__).with_name("publish_probe.py")
 TUNING = ["--cpu-dma-latency-us", "0", "--rt-priority", "10"]
 CONFIGS = {  # name -> (estimator flags, controller flags)
@@ -263,6 +266,7 @@ def _pipeline(manager: ProcessManager, endpoint: str, fps: float, wrench_hz: flo
 
 
 @pytest.mark.bench
+@pytest.mark.timeout(900)  # about 4 minutes of runs: over the suite's 300 s default on a slow day
 def test_frame_to_command_latency(tmp_path: Path) -> None:
     manager = ProcessManager(tmp_path)
     endpoint = f"tcp/127.0.0.1:{find_free_port()}"
@@ -300,6 +304,13 @@ def test_frame_to_command_latency(tmp_path: Path) -> None:
               f"p50 {u50:.2f} p99 {u99:.2f} ms | received p50 {r50:.2f} p99 {r99:.2f} ms | estimate p50 "
               f"{e50:.2f} p99 {e99:.2f} ms | bare p50 {b50:.2f} p99 {b99:.2f} ms | published/bare p50 "
               f"{u50 / b50:.1f}x p99 {u99 / b99:.1f}x")
+    # the target as a figure, not an assertion: the p99 moves with the machine's noise
+    for config, fps, wrench_hz, _, run in rows:
+        if fps == 30.0:
+            u99 = _p50_p99_ms(run.published)[1]
+            verdict = "under" if u99 < TARGET_P99_MS else "NOT under"
+            print(f"  target: {config} 30 fps, wrench {wrench_hz:4.0f} Hz: published p99 {u99:.2f} ms, "
+                  f"{verdict} {TARGET_P99_MS:g} ms")
 
 
 if __name__ == "__main__":
