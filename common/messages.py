@@ -139,7 +139,8 @@ class SlipEstimate(Message):
     frame_seq: int
     wrench_skew_ns: int
     # slipgrip addition to the contract (optional; None when unknown): the one-sigma
-    # error of phi from the measurement noise, see common.estimation.phi_uncertainty
+    # error of phi from the measurement noise and the stamps' error while the load
+    # changes, see common.estimation.phi_uncertainty and the estimator's _estimate
     phi_std: float | None = None
     # slipgrip addition (optional): how far the dot moved since the previous frame, m.
     # The dot cannot move while the contact sticks: a jump is gross slip.

@@ -17,6 +17,7 @@ seq as one already held) is ignored and counted.
 from __future__ import annotations
 
 import bisect
+import math
 from collections import deque
 from dataclasses import dataclass
 from enum import Enum
@@ -122,6 +123,28 @@ class WrenchBuffer:
             return Lookup.INVALID_SAMPLE, None
         w = (stamp_ns - before.stamp_ns) / (after.stamp_ns - before.stamp_ns)
         return Lookup.OK, _blend(before, after, w, skew)
+
+    def load_rate(self, stamp_ns: int) -> float:
+        """|d f_l / dt| at ``stamp_ns``, N/s (f_l the tangential force, the norm of x
+        and y): the slope between the oldest valid sample within ``max_skew_ns`` before
+        the stamp and the first valid one at or after it (the newest, when none is yet).
+        The samples a lookup at the stamp used, no later ones, so the result does not
+        depend on when later samples arrived. 0.0 without two such samples."""
+        stamps = self._stamps
+        if len(stamps) < 2:
+            return 0.0
+        lo = bisect.bisect_left(stamps, stamp_ns - self.max_skew_ns)
+        hi = min(bisect.bisect_left(stamps, stamp_ns), len(stamps) - 1)
+        samples = self._samples
+        while lo < hi and not samples[lo].valid:
+            lo += 1
+        while hi > lo and not samples[hi].valid:
+            hi -= 1
+        if hi <= lo:
+            return 0.0
+        first, last = samples[lo], samples[hi]
+        df = math.hypot(last.force_n[0], last.force_n[1]) - math.hypot(first.force_n[0], first.force_n[1])
+        return abs(df) / ((last.stamp_ns - first.stamp_ns) * 1e-9)
 
     def _extrapolate(self, stamp_ns: int) -> tuple[Lookup, Aligned | None]:
         window = []

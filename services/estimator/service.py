@@ -79,6 +79,10 @@ class EstimatorSettings:
     # per frame at 2 grey levels of noise (docs/vision.md); the force to a few mN
     displacement_noise_px: float = 0.005
     force_noise_n: float = 0.003
+    # one-sigma error of a frame's stamp against the wrench's (exposure vs stamp, the
+    # sensor's filter): while the load changes it is an error in f_l of the load's
+    # rate times this, which dominates phi_std at a load's onset (see _estimate)
+    stamp_error_ms: float = 2.0
     # the dot is stuck to the plate while the contact sticks; a frame-to-frame jump
     # larger than this is gross slip (the dot is located to ~0.01 px)
     gross_slip_px: float = 0.3
@@ -108,6 +112,8 @@ class EstimatorSettings:
                 f"displacement_noise_px = {self.displacement_noise_px!r}, force_noise_n = "
                 f"{self.force_noise_n!r}: both must be >= 0"
             )
+        if not 0 <= self.stamp_error_ms <= 100:
+            raise ConfigError(f"stamp_error_ms = {self.stamp_error_ms!r}: must be in [0, 100] ms")
 
 
 @dataclass
@@ -326,10 +332,14 @@ class EstimatorService:
         rig = self.settings.rig
         f_l = math.hypot(w.force_n[0], w.force_n[1])
         a_m = self._radius_m(p.measurement)
+        # The load's error at the frame's stamp: the sensor's noise, and the load's rate
+        # times the stamps' error. At a load's onset (f_l small, changing fast) the
+        # second is several times the first, and phi, ill-conditioned there, with it.
+        timing_n = self.buffer.load_rate(p.stamp_ns) * self.settings.stamp_error_ms * 1e-3
         r: SlipResult = estimate_slip(
             p.ecc[0], p.ecc[1], a_m, f_l, rig.finger, rig.vision.eccentricity,
             displacement_noise_m=self.settings.displacement_noise_px / rig.vision.pixels_per_m,
-            force_noise_n=self.settings.force_noise_n,
+            force_noise_n=math.hypot(self.settings.force_noise_n, timing_n),
         )
         return SlipEstimate(
             stamp_ns=p.stamp_ns,
@@ -412,6 +422,9 @@ def add_estimator_args(parser: argparse.ArgumentParser) -> None:
                    help="one-sigma noise of the measured displacement, for phi_std (%(default)s px)")
     g.add_argument("--force-noise-n", type=float, default=d.force_noise_n,
                    help="one-sigma noise of the tangential force, for phi_std (%(default)s N)")
+    g.add_argument("--stamp-error-ms", type=float, default=d.stamp_error_ms,
+                   help="one-sigma error of a frame's stamp against the wrench's; times the load's "
+                        "rate it is a force error, for phi_std (%(default)s ms)")
 
 
 def estimator_settings(args: argparse.Namespace, rig: RigSettings) -> EstimatorSettings:
@@ -427,5 +440,6 @@ def estimator_settings(args: argparse.Namespace, rig: RigSettings) -> EstimatorS
         gross_slip_px=args.gross_slip_px,
         wrench_latency_ms=args.wrench_latency_ms,
         force_noise_n=args.force_noise_n,
+        stamp_error_ms=args.stamp_error_ms,
         prewarm_ms=args.prewarm_ms,
     )

@@ -75,3 +75,36 @@ def test_extrapolation_extends_the_recent_line_and_never_beats_interpolation():
     b.add(_s(3, 13, 5.0, valid=False))
     assert b.lookup(14 * MS, extrapolate=True)[0] is Lookup.INVALID_SAMPLE
     assert WrenchBuffer().lookup(0, extrapolate=True)[0] is Lookup.EMPTY
+
+
+def _ramp_buffer(rate_n_per_s: float, n: int = 20, period_ns: int = 2_000_000) -> WrenchBuffer:
+    buf = WrenchBuffer(max_skew_ns=5_000_000)
+    for i in range(n):
+        t = i * period_ns
+        f = rate_n_per_s * t * 1e-9
+        buf.add(WrenchSample(t, i, (0.6 * f, 0.8 * f, -5.0), (0.0, 0.0, 0.0), True))
+    return buf
+
+
+def test_load_rate_is_the_tangential_load_slope_around_the_stamp():
+    buf = _ramp_buffer(6.85)
+    assert buf.load_rate(15_000_000) == pytest.approx(6.85, rel=1e-9)  # between samples
+    assert buf.load_rate(16_000_000) == pytest.approx(6.85, rel=1e-9)  # on one
+    assert buf.load_rate(39_000_000) == pytest.approx(6.85, rel=1e-9)  # past the newest (extrapolation)
+    assert buf.load_rate(60_000_000) == 0.0  # no sample within max_skew
+    assert WrenchBuffer().load_rate(0) == 0.0
+
+
+def test_load_rate_uses_no_sample_after_the_one_the_lookup_needs():
+    buf = _ramp_buffer(2.0, n=9)  # samples at 0..16 ms
+    before = buf.load_rate(15_000_000)
+    # a step after the sample at 16 ms: an interpolated estimate at 15 ms was resolved
+    # by then, and must come out the same whether this sample arrived or not
+    buf.add(WrenchSample(18_000_000, 100, (0.0, 50.0, -5.0), (0.0, 0.0, 0.0), True))
+    assert buf.load_rate(15_000_000) == before == pytest.approx(2.0, rel=1e-9)
+
+
+def test_load_rate_skips_invalid_samples():
+    buf = _ramp_buffer(2.0, n=5)  # samples at 0, 2, 4, 6, 8 ms
+    buf.add(WrenchSample(9_000_000, 100, (0.0, 99.0, -5.0), (0.0, 0.0, 0.0), False))
+    assert buf.load_rate(9_000_000) == pytest.approx(2.0, rel=1e-9)

@@ -58,8 +58,24 @@ def test_template_then_estimates_and_a_dot_jump_is_gross_slip():
     assert out[15].reason != "gross_slip"  # stuck again where it stopped
     assert est.gross_slips == 1
     valid = [e for e in out if e.valid]
-    assert len(valid) >= 6 and all(e.phi_std is not None and 0 < e.phi_std < 0.1 for e in valid)
+    # the first loaded frame sits on the load's step: which side of it the picture saw
+    # is as unsure as the stamps (--stamp-error-ms), so its phi is worth little
+    onset, steady = valid[0], valid[1:]
+    assert onset.frame_seq == 10 and onset.phi_std is not None and onset.phi_std > 1.0
+    assert len(steady) >= 6 and all(e.phi_std is not None and 0 < e.phi_std < 0.1 for e in steady)
     assert all(abs(e.phi - PHI) < 0.05 for e in valid)
+
+
+def test_phi_std_counts_the_stamps_error_while_the_load_changes():
+    xs = [160.0] * 14
+    _, with_error, _ = _run(xs)
+    _, without, _ = _run(xs, stamp_error_ms=0.0)
+    pairs = [(a, b) for a, b in zip(with_error, without, strict=True) if a.valid]
+    assert [a.phi for a, _ in pairs] == [b.phi for _, b in pairs]  # the estimate itself is unchanged
+    (onset_a, onset_b), *steady = pairs
+    assert onset_b.phi_std is not None and onset_b.phi_std < 0.1  # the sensor's noise alone
+    assert onset_a.phi_std is not None and onset_a.phi_std > 10 * onset_b.phi_std
+    assert all(a.phi_std == b.phi_std for a, b in steady)  # a constant load: no timing term
 
 
 def test_template_query_re_registers():
