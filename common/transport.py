@@ -13,7 +13,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import os
 import socket
+import threading
 from collections.abc import Iterable
 
 import zenoh
@@ -133,9 +136,7 @@ def run_router(argv: list[str] | None = None) -> int:
     """``python -m common.transport [--listen ENDPOINT ...]``: a zenoh router on loopback
     for services to ``--connect`` to, until SIGINT/SIGTERM. Default listen endpoint
     ``tcp/127.0.0.1:7447``. Returns the exit code (0 on a signal, 2 on bad flags)."""
-    import logging
     import signal
-    import threading
 
     parser = argparse.ArgumentParser(prog="python -m common.transport", description=run_router.__doc__)
     add_common_args(parser)
@@ -150,6 +151,9 @@ def run_router(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         log.error("%s", err)
         return 2
+    from common.runtime import enable_stack_dumps  # here: common.runtime imports this module
+
+    enable_stack_dumps()  # kill -USR2 (``slipgrip up`` before it escalates) dumps, not kills
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, frame: stop.set())
@@ -158,12 +162,46 @@ def run_router(argv: list[str] | None = None) -> int:
     except Exception as err:  # zenoh.ZError: port in use, bad endpoint
         log.error("cannot open the zenoh %s: %s", args.mode, err)
         return 2
-    with session:
+    try:
         log.info("zenoh %s up on %s (id %s)", args.mode, ", ".join(args.listen) or "the configured endpoints", session.zid())
         while not stop.wait(0.2):
             pass
+    finally:
+        if not close_within(session, ROUTER_CLOSE_TIMEOUT_S):
+            # A router holds nothing to lose: exit rather than outlive the launcher's
+            # grace period (zenoh's own close gives up only after about 10 s).
+            log.warning("zenoh %s: the session did not close within %s s; exiting without it",
+                        args.mode, ROUTER_CLOSE_TIMEOUT_S)
+            logging.shutdown()
+            os._exit(0)
     log.info("zenoh %s stopped", args.mode)
     return 0
+
+
+#: how long the router waits for its session to close before it exits anyway
+ROUTER_CLOSE_TIMEOUT_S = 3.0
+
+
+def close_within(session: zenoh.Session, timeout_s: float) -> bool:
+    """Close ``session`` on a helper thread; True if that finished within ``timeout_s``.
+
+    zenoh's close can block for about 10 s before it raises "close operation timed
+    out" (eclipse-zenoh/zenoh#2675); the router once outlived the launcher's 5 s
+    grace after SIGINT that way, as the services left. A raised error counts as
+    finished and is logged.
+    """
+    done = threading.Event()
+
+    def close() -> None:
+        try:
+            session.close()
+        except Exception as err:  # zenoh.ZError
+            logging.getLogger("common.transport").warning("closing the zenoh session: %s", err)
+        finally:
+            done.set()
+
+    threading.Thread(target=close, name="zenoh-close", daemon=True).start()
+    return done.wait(timeout_s)
 
 
 if __name__ == "__main__":
