@@ -24,6 +24,8 @@ import zenoh
 from common.errors import ConfigError
 from common.keys import DEFAULT_RIG, prefix
 
+log = logging.getLogger("common.transport")  # by name: also when run as __main__
+
 MODES = ("peer", "client", "router")
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"  # a free loopback port, chosen by the OS
 DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"  # zenoh's usual router port, loopback only
@@ -143,7 +145,6 @@ def run_router(argv: list[str] | None = None) -> int:
     parser.set_defaults(mode="router")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    log = logging.getLogger("common.transport")
     if not args.listen and args.zenoh_config is None:
         args.listen = [DEFAULT_ROUTER_LISTEN]
     try:
@@ -196,7 +197,7 @@ def close_within(session: zenoh.Session, timeout_s: float) -> bool:
         try:
             session.close()
         except Exception as err:  # zenoh.ZError
-            logging.getLogger("common.transport").warning("closing the zenoh session: %s", err)
+            log.warning("closing the zenoh session: %s", err)
         finally:
             done.set()
 
