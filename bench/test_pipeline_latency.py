@@ -293,6 +293,7 @@ def test_frame_to_command_latency(tmp_path: Path) -> None:
     for config in CONFIGS:
         if config not in configs:
             print(f"  {config}: skipped, needs root (a CPU latency request and SCHED_FIFO)")
+    targets = []  # the target as a figure, not an assertion: the p99 moves with the machine's noise
     for config, fps, wrench_hz, bare, run in rows:
         assert len(run.received) > 0.5 * (run.sent - WARMUP_FRAMES), (config, fps, wrench_hz, run)
         assert len(run.published) >= len(run.received), (len(run.published), len(run.received))
@@ -304,13 +305,11 @@ def test_frame_to_command_latency(tmp_path: Path) -> None:
               f"p50 {u50:.2f} p99 {u99:.2f} ms | received p50 {r50:.2f} p99 {r99:.2f} ms | estimate p50 "
               f"{e50:.2f} p99 {e99:.2f} ms | bare p50 {b50:.2f} p99 {b99:.2f} ms | published/bare p50 "
               f"{u50 / b50:.1f}x p99 {u99 / b99:.1f}x")
-    # the target as a figure, not an assertion: the p99 moves with the machine's noise
-    for config, fps, wrench_hz, _, run in rows:
         if fps == 30.0:
-            u99 = _p50_p99_ms(run.published)[1]
             verdict = "under" if u99 < TARGET_P99_MS else "NOT under"
-            print(f"  target: {config} 30 fps, wrench {wrench_hz:4.0f} Hz: published p99 {u99:.2f} ms, "
-                  f"{verdict} {TARGET_P99_MS:g} ms")
+            targets.append(f"  target: {config} 30 fps, wrench {wrench_hz:4.0f} Hz: published p99 {u99:.2f} ms, "
+                           f"{verdict} {TARGET_P99_MS:g} ms")
+    print("\n".join(targets))
 
 
 if __name__ == "__main__":
