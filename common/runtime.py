@@ -46,12 +46,7 @@ import zenoh
 from common import keys
 from common.errors import ConfigError, DeviceError, DeviceTimeoutError, MessageError
 from common.messages import Message, Status, decode, encode
-from common.transport import (
-    SESSION_CLOSE_TIMEOUT_S,
-    close_within,
-    exit_unclosed,
-    zenoh_config_from_args,
-)
+from common.transport import zenoh_config_from_args
 from common.tuning import tuned, tuning_settings
 
 log = logging.getLogger(__name__)
@@ -425,27 +420,20 @@ class ZenohRuntime(_BaseRuntime):
             raise RuntimeError("the runtime is not open: call open() or use it in a with block")
         return self._session
 
-    def close(self, timeout_s: float | None = None) -> bool:
-        """Undeclare everything and close the session. Idempotent. With ``timeout_s``
-        the session closes on a helper thread (``common.transport.close_within``), and
-        False says it had not finished by then; True otherwise."""
+    def close(self) -> None:
+        """Undeclare everything and close the session. Idempotent."""
         session, self._session = self._session, None
         if session is None:
-            return True
+            return
         for entity in [self._token, *self._publishers.values(), *self._declared]:
             if entity is not None:
                 entity.undeclare()
         self._token = None
         self._publishers.clear()
         self._declared.clear()
-        if timeout_s is None:
-            session.close()
-            closed = True
-        else:
-            closed = close_within(session, timeout_s)
+        session.close()
         with self._cond:
             self._queue.clear()
-        return closed
 
     def __enter__(self) -> ZenohRuntime:
         return self.open()
@@ -621,9 +609,7 @@ def enable_stack_dumps() -> None:
     faulthandler.register(STACK_DUMP_SIGNAL, all_threads=True)
 
 
-def run_service(
-    service: Service, args: argparse.Namespace, name: str | None = None, *, exit_if_stuck: bool = True
-) -> int:
+def run_service(service: Service, args: argparse.Namespace, name: str | None = None) -> int:
     """Run ``service`` in this process from the flags of ``add_common_args``; the exit code.
 
     Opens a ZenohRuntime (the service name is ``name``, else ``service.name``, else the
@@ -633,10 +619,7 @@ def run_service(
     ``common.tuning.add_tuning_args``, where the program has them, are applied for
     the service's lifetime. Returns 0 on a clean stop, 2 on
     bad flags, 1 if attach/close raised (the error is logged); a second signal exits
-    at once with 1. A session that has not closed ``SESSION_CLOSE_TIMEOUT_S`` after
-    everything else (zenoh's close can hang for about 10 s) ends the process at once
-    with that code (``exit_unclosed``), unless ``exit_if_stuck`` is False (a caller
-    that is not the process's entry point: a test).
+    at once with 1.
     """
     if not logging.getLogger().handlers:
         logging.basicConfig(
@@ -684,12 +667,8 @@ def run_service(
         log.error("%s: %s", service_name, err)
         code = 2
     finally:
-        closed = rt.close(timeout_s=SESSION_CLOSE_TIMEOUT_S)
+        rt.close()
         held.close()
-        if not closed:
-            if exit_if_stuck:
-                exit_unclosed(service_name, code)
-            log.warning("%s: the zenoh session did not close within %s s", service_name, SESSION_CLOSE_TIMEOUT_S)
         gc.enable()
         for sig, handler in previous.items():
             signal.signal(sig, handler)

@@ -18,7 +18,6 @@ import os
 import socket
 import threading
 from collections.abc import Iterable
-from typing import NoReturn
 
 import zenoh
 
@@ -169,15 +168,19 @@ def run_router(argv: list[str] | None = None) -> int:
         while not stop.wait(0.2):
             pass
     finally:
-        if not close_within(session, SESSION_CLOSE_TIMEOUT_S):
-            exit_unclosed(f"zenoh {args.mode}", 0)
+        if not close_within(session, ROUTER_CLOSE_TIMEOUT_S):
+            # A router holds nothing to lose: exit rather than outlive the launcher's
+            # grace period (zenoh's own close gives up only after about 10 s).
+            log.warning("zenoh %s: the session did not close within %s s; exiting without it",
+                        args.mode, ROUTER_CLOSE_TIMEOUT_S)
+            logging.shutdown()
+            os._exit(0)
     log.info("zenoh %s stopped", args.mode)
     return 0
 
 
-#: how long a program's session may take to close at exit (``close_within``) before
-#: the program exits without it (``exit_unclosed``): within a service's 2 s budget
-SESSION_CLOSE_TIMEOUT_S = 1.5
+#: how long the router waits for its session to close before it exits anyway
+ROUTER_CLOSE_TIMEOUT_S = 3.0
 
 
 def close_within(session: zenoh.Session, timeout_s: float) -> bool:
@@ -200,17 +203,6 @@ def close_within(session: zenoh.Session, timeout_s: float) -> bool:
 
     threading.Thread(target=close, name="zenoh-close", daemon=True).start()
     return done.wait(timeout_s)
-
-
-def exit_unclosed(what: str, exit_code: int) -> NoReturn:
-    """End a program whose session did not close within ``SESSION_CLOSE_TIMEOUT_S``:
-    log it, flush the logs and exit with ``exit_code`` at once (the interpreter would
-    wait for the close at exit). For a process's entry point only, after its own
-    clean-up; never in a process that hosts other work (a test run)."""
-    log.warning("%s: the zenoh session did not close within %s s; exiting without it",
-                what, SESSION_CLOSE_TIMEOUT_S)
-    logging.shutdown()
-    os._exit(exit_code)
 
 
 if __name__ == "__main__":

@@ -19,7 +19,6 @@ from common.errors import DeviceError, DeviceTimeoutError
 from common.messages import Status, Wrench, decode, encode
 from common.runtime import STOP_TIMEOUT_S, ZenohRuntime, query, run_service
 from common.transport import add_common_args
-from tests.common.test_transport import _StuckSession
 from tests.conftest import ProcessManager, ServiceProcess, loopback_config, wait_until
 
 
@@ -139,20 +138,6 @@ def test_garbage_is_collected_between_work_items_not_during_them() -> None:
             gc.unfreeze()
     assert seen_during == [False]  # with the collector left on, the allocations collect it
     assert collected == ["cycle"]
-
-
-def test_close_with_a_timeout_says_whether_the_session_closed() -> None:
-    rt = ZenohRuntime("solo", "rigsolo", loopback_config(), status_period_s=None).open()
-    assert rt.close(timeout_s=5.0) is True
-    assert rt.close(timeout_s=5.0) is True  # idempotent
-    stuck_rt = ZenohRuntime("stuck", "rigsolo", loopback_config(), status_period_s=None).open()
-    real, stuck = stuck_rt.session, _StuckSession()
-    stuck_rt._session = stuck  # type: ignore[assignment]  # a close that hangs, as zenoh's can
-    try:
-        assert stuck_rt.close(timeout_s=0.2) is False
-    finally:
-        stuck.release.set()
-        real.close()
 
 
 def test_run_returns_the_exit_code_given_to_request_stop() -> None:
@@ -336,7 +321,7 @@ def _flags(*argv: str) -> argparse.Namespace:
 
 def test_run_service_exit_codes() -> None:
     broken = _Broken()
-    assert run_service(broken, _flags("--rig", "rigbroken"), exit_if_stuck=False) == 1  # attach raised
+    assert run_service(broken, _flags("--rig", "rigbroken")) == 1  # attach raised
     assert broken.closed  # close() is called all the same: the device is left safe
-    assert run_service(_Broken(), _flags("--mode", "client"), exit_if_stuck=False) == 2  # client without --connect
+    assert run_service(_Broken(), _flags("--mode", "client")) == 2  # client without --connect
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored

@@ -35,14 +35,7 @@ import zenoh
 from common import keys
 from common.errors import ConfigError, MessageError
 from common.messages import Frame, Wrench, decode, encode
-from common.runtime import enable_stack_dumps
-from common.transport import (
-    SESSION_CLOSE_TIMEOUT_S,
-    add_common_args,
-    close_within,
-    exit_unclosed,
-    zenoh_config_from_args,
-)
+from common.transport import add_common_args, zenoh_config_from_args
 from common.tuning import add_tuning_args, tuned, tuning_settings
 from tests.services.pipeline import case
 
@@ -111,8 +104,7 @@ def run(args: argparse.Namespace, stop: threading.Event, wake: threading.Event) 
     hold_ns = round(args.max_hold_ms * 1e6)
     clock = SceneClock(wake)
     encoding = zenoh.Encoding("application/msgpack")
-    session = zenoh.open(zenoh_config_from_args(args))
-    try:
+    with zenoh.open(zenoh_config_from_args(args)) as session:
         sub = None
         constant = args.constant_scene_s is not None
         if not constant:
@@ -156,9 +148,6 @@ def run(args: argparse.Namespace, stop: threading.Event, wake: threading.Event) 
         pub.undeclare()
         if sub is not None:
             sub.undeclare()
-    finally:
-        if not close_within(session, SESSION_CLOSE_TIMEOUT_S):
-            exit_unclosed(SERVICE, 0)  # as a service would: zenoh's close can hang for 10 s
     log.info("published %s wrenches", seq)
     return 0
 
@@ -183,7 +172,6 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         log.error("%s", err)
         return 2
-    enable_stack_dumps()  # a stop that hangs says where (the tests send SIGUSR2 first)
     stop, wake = threading.Event(), threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
