@@ -1,4 +1,4 @@
-"""Child processes that do not outlive their parent.
+"""Child processes that do not outlive their parent, and a stop flag for signal handlers.
 
 ``die_with_parent()`` is the ``preexec_fn`` for ``subprocess.Popen``: on Linux the
 child gets SIGTERM when the thread that started it dies, however it dies (SIGKILL
@@ -13,6 +13,7 @@ from __future__ import annotations
 import ctypes
 import signal
 import threading
+import time
 from collections.abc import Callable
 
 _PR_SET_PDEATHSIG = 1
@@ -41,3 +42,35 @@ def die_with_parent() -> Callable[[], None] | None:
     if _PRCTL is None or threading.current_thread() is not threading.main_thread():
         return None
     return _set_pdeathsig
+
+
+class StopRequest:
+    """A stop flag a signal handler may set: ``set()`` takes no lock.
+
+    ``threading.Event.set()`` does, the lock of the Event's condition; a handler runs
+    on the main thread between two bytecodes, and when that thread was inside the
+    same Event's ``wait()`` holding that lock, the handler waits for itself for ever
+    (seen in the test wrench publisher's SIGINT handler, by its stack dump; the
+    router had the same handler and once did not stop).
+    ``wait`` polls the flag every ``poll_s``: a stop is seen that much later.
+    """
+
+    def __init__(self, poll_s: float = 0.05) -> None:
+        self._requested = False
+        self._poll_s = poll_s
+
+    def set(self) -> None:
+        self._requested = True
+
+    def is_set(self) -> bool:
+        return self._requested
+
+    def wait(self, timeout_s: float) -> bool:
+        """True once set, False after ``timeout_s`` without it."""
+        deadline = time.monotonic() + timeout_s
+        while not self._requested:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            time.sleep(min(self._poll_s, remaining))
+        return True

@@ -14,13 +14,12 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import socket
-import threading
 from collections.abc import Iterable
 
 import zenoh
 
+from common.children import StopRequest
 from common.errors import ConfigError
 from common.keys import DEFAULT_RIG, prefix
 
@@ -155,7 +154,7 @@ def run_router(argv: list[str] | None = None) -> int:
     from common.runtime import enable_stack_dumps  # here: common.runtime imports this module
 
     enable_stack_dumps()  # kill -USR2 (``slipgrip up`` before it escalates) dumps, not kills
-    stop = threading.Event()
+    stop = StopRequest()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, frame: stop.set())
     try:
@@ -163,46 +162,12 @@ def run_router(argv: list[str] | None = None) -> int:
     except Exception as err:  # zenoh.ZError: port in use, bad endpoint
         log.error("cannot open the zenoh %s: %s", args.mode, err)
         return 2
-    try:
+    with session:
         log.info("zenoh %s up on %s (id %s)", args.mode, ", ".join(args.listen) or "the configured endpoints", session.zid())
         while not stop.wait(0.2):
             pass
-    finally:
-        if not close_within(session, ROUTER_CLOSE_TIMEOUT_S):
-            # A router holds nothing to lose: exit rather than outlive the launcher's
-            # grace period (zenoh's own close gives up only after about 10 s).
-            log.warning("zenoh %s: the session did not close within %s s; exiting without it",
-                        args.mode, ROUTER_CLOSE_TIMEOUT_S)
-            logging.shutdown()
-            os._exit(0)
     log.info("zenoh %s stopped", args.mode)
     return 0
-
-
-#: how long the router waits for its session to close before it exits anyway
-ROUTER_CLOSE_TIMEOUT_S = 3.0
-
-
-def close_within(session: zenoh.Session, timeout_s: float) -> bool:
-    """Close ``session`` on a helper thread; True if that finished within ``timeout_s``.
-
-    zenoh's close can block for about 10 s before it raises "close operation timed
-    out" (eclipse-zenoh/zenoh#2675); the router once outlived the launcher's 5 s
-    grace after SIGINT that way, as the services left. A raised error counts as
-    finished and is logged.
-    """
-    done = threading.Event()
-
-    def close() -> None:
-        try:
-            session.close()
-        except Exception as err:  # zenoh.ZError
-            log.warning("closing the zenoh session: %s", err)
-        finally:
-            done.set()
-
-    threading.Thread(target=close, name="zenoh-close", daemon=True).start()
-    return done.wait(timeout_s)
 
 
 if __name__ == "__main__":

@@ -42,7 +42,7 @@ import zenoh
 
 from common import keys
 from common.canbus import LoopbackCanServer
-from common.children import die_with_parent
+from common.children import StopRequest, die_with_parent
 from common.errors import SlipgripError
 from common.runtime import STACK_DUMP_SIGNAL, enable_stack_dumps
 from common.transport import free_loopback_port, zenoh_config
@@ -937,7 +937,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{s.key:<12} {s.role:<8} {s.name:<10} python -m {s.module} {' '.join(s.args)}")
         return 0
 
-    stop = threading.Event()
+    stop = StopRequest()  # set by the signal handler: no lock (see StopRequest)
     starting = True
 
     def on_signal(signum: int, frame: FrameType | None) -> None:

@@ -50,6 +50,7 @@ import can
 import canopen
 from canopen.objectdictionary import ODVariable
 
+from common.children import StopRequest
 from services.motor import objects as obj
 from services.motor.od import build_object_dictionary
 
@@ -762,7 +763,7 @@ def main(argv: list[str] | None = None) -> int:
             torque_constant_nm_per_a=args.torque_constant_nm_per_a)
     except ValueError as err:
         parser.error(str(err))
-    stop = threading.Event()
+    stop = StopRequest()  # set by the signal handler: no lock (see StopRequest)
 
     def _on_signal(signum: int, frame: FrameType | None) -> None:
         stop.set()

@@ -13,8 +13,8 @@ import pytest
 import zenoh
 
 from common.errors import ConfigError
-from common.transport import add_common_args, close_within, zenoh_config_from_args
-from tests.conftest import ProcessManager, loopback_config, wait_until
+from common.transport import add_common_args, zenoh_config_from_args
+from tests.conftest import ProcessManager, wait_until
 
 
 def parse(*argv: str) -> argparse.Namespace:
@@ -139,26 +139,3 @@ def test_router_process_relays_between_clients(
     assert router.alive
     assert router.stop(signal.SIGTERM) == 0
     assert "zenoh router stopped" in router.output()
-
-
-class _StuckSession:
-    def __init__(self) -> None:
-        self.release = threading.Event()
-
-    def close(self) -> None:
-        self.release.wait(10.0)
-
-
-class _FailingSession:
-    def close(self) -> None:
-        raise RuntimeError("close operation timed out")
-
-
-def test_close_within_gives_up_on_a_close_that_blocks() -> None:
-    stuck = _StuckSession()
-    try:
-        assert close_within(stuck, 0.2) is False  # type: ignore[arg-type]
-    finally:
-        stuck.release.set()
-    assert close_within(_FailingSession(), 5.0) is True  # type: ignore[arg-type]  # an error is an end
-    assert close_within(zenoh.open(loopback_config()), 10.0) is True

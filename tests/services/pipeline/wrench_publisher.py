@@ -33,8 +33,10 @@ from types import FrameType
 import zenoh
 
 from common import keys
+from common.children import StopRequest
 from common.errors import ConfigError, MessageError
 from common.messages import Frame, Wrench, decode, encode
+from common.runtime import enable_stack_dumps
 from common.transport import add_common_args, zenoh_config_from_args
 from common.tuning import add_tuning_args, tuned, tuning_settings
 from tests.services.pipeline import case
@@ -97,9 +99,9 @@ class SceneClock:
             return (k + w) / self.fps
 
 
-def run(args: argparse.Namespace, stop: threading.Event, wake: threading.Event) -> int:
-    """Publish until ``stop`` is set (``wake`` is set by new frames and by a stop); the
-    exit code."""
+def run(args: argparse.Namespace, stop: StopRequest, wake: threading.Event) -> int:
+    """Publish until ``stop`` is set (``wake`` is set by new frames; a stop is seen at
+    the next sample, at most ``--max-hold-ms`` later); the exit code."""
     period_ns = round(1e9 / args.rate_hz)
     hold_ns = round(args.max_hold_ms * 1e6)
     clock = SceneClock(wake)
@@ -172,11 +174,11 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         log.error("%s", err)
         return 2
-    stop, wake = threading.Event(), threading.Event()
+    enable_stack_dumps()  # a stop that hangs says where (the tests send SIGUSR2 first)
+    stop, wake = StopRequest(), threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-        wake.set()
+        stop.set()  # not wake.set(): the main thread may be inside wake.wait()
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
