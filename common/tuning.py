@@ -1,6 +1,6 @@
 """Real-time tuning of a service process, for the latency of the control loop.
 
-Two opt-in settings, both off by default and both Linux's standard means:
+Three opt-in settings, all off by default and all Linux's standard means:
 
 - ``--cpu-dma-latency-us N``: while the service runs, hold a PM QoS request on
   ``/dev/cpu_dma_latency`` that keeps every CPU out of idle states whose exit
@@ -17,9 +17,17 @@ Two opt-in settings, both off by default and both Linux's standard means:
   (``/proc/sys/kernel/sched_rt_runtime_us``, 95 % by default) still leaves the
   rest of the system a share of each CPU.
 
-Both need privileges (root, or write access to the device; CAP_SYS_NICE or an
-rtprio limit). A request that cannot be met is logged as a warning and the service
-runs on untuned: tuning changes how fast, never what, a service computes.
+- ``--cpu-affinity CPUS``: run the service's threads, its own and zenoh's, on
+  these CPUs only (a Linux CPU list: ``1``, ``0,2-3``). On this 2-core VM, the
+  estimator alone on one CPU and everything else on the other takes about a tenth
+  off the frame-to-command latency: a thread woken by another on the same CPU
+  needs no inter-processor interrupt, which costs a VM exit, and the estimator's
+  caches keep what its last frame and its prewarm left there (docs/running.md).
+
+The first two need privileges (root, or write access to the device; CAP_SYS_NICE
+or an rtprio limit); the third does not. A request that cannot be met is logged as
+a warning and the service runs on untuned: tuning changes how fast, never what, a
+service computes.
 """
 
 from __future__ import annotations
@@ -39,38 +47,67 @@ log = logging.getLogger(__name__)
 
 CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
 MAX_LATENCY_US = 2_000_000_000  # the kernel's "no constraint" value
+MAX_CPUS = 8192  # the kernel's largest NR_CPUS
 
 
 @dataclass(frozen=True)
 class TuningSettings:
     """``cpu_dma_latency_us``: None (off) or the largest idle-exit latency allowed;
-    ``rt_priority``: None (off) or the SCHED_FIFO priority of the service's threads."""
+    ``rt_priority``: None (off) or the SCHED_FIFO priority of the service's threads;
+    ``cpu_affinity``: None (off) or the CPUs the service's threads may run on."""
 
     cpu_dma_latency_us: int | None = None
     rt_priority: int | None = None
+    cpu_affinity: frozenset[int] | None = None
 
     def __post_init__(self) -> None:
+        if self.cpu_affinity is not None and (not self.cpu_affinity or min(self.cpu_affinity) < 0):
+            raise ConfigError(f"--cpu-affinity {sorted(self.cpu_affinity)}: must name at least one CPU, none negative")
         if self.cpu_dma_latency_us is not None and not 0 <= self.cpu_dma_latency_us < MAX_LATENCY_US:
             raise ConfigError(f"--cpu-dma-latency-us {self.cpu_dma_latency_us}: must be in [0, {MAX_LATENCY_US})")
         if self.rt_priority is not None and not 1 <= self.rt_priority <= 99:
             raise ConfigError(f"--rt-priority {self.rt_priority}: must be in [1, 99]")
 
 
+def parse_cpu_list(text: str) -> frozenset[int]:
+    """The CPUs of a Linux CPU list (``0``, ``1,3``, ``0-2,5``). Raises ConfigError."""
+    cpus: set[int] = set()
+    for part in text.split(","):
+        first, dash, last = part.strip().partition("-")
+        try:
+            lo = int(first)
+            hi = int(last) if dash else lo
+        except ValueError:
+            raise ConfigError(f"--cpu-affinity {text!r}: expected a CPU list such as 1 or 0,2-3") from None
+        if lo < 0 or hi < lo or hi >= MAX_CPUS:
+            raise ConfigError(f"--cpu-affinity {text!r}: {part.strip()!r} is not a CPU (0..{MAX_CPUS - 1}) "
+                              "or a rising range of them")
+        cpus.update(range(lo, hi + 1))
+    return frozenset(cpus)
+
+
 def add_tuning_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add ``--cpu-dma-latency-us`` and ``--rt-priority`` (see the module docstring)."""
-    g = parser.add_argument_group("real-time tuning (Linux; needs privileges; off by default)")
+    """Add ``--cpu-dma-latency-us``, ``--rt-priority`` and ``--cpu-affinity`` (see the
+    module docstring)."""
+    g = parser.add_argument_group("real-time tuning (Linux; off by default)")
     g.add_argument("--cpu-dma-latency-us", type=int, default=None, metavar="US",
                    help="hold a PM QoS request keeping the CPUs out of idle states slower to wake "
-                        "than this, while the service runs (0: they poll); system-wide, costs power")
+                        "than this, while the service runs (0: they poll); system-wide, costs power; "
+                        "needs root or write access to /dev/cpu_dma_latency")
     g.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="run the service's threads (its own and zenoh's) under SCHED_FIFO at "
-                        "priority N (1..99)")
+                        "priority N (1..99); needs root, CAP_SYS_NICE or an rtprio limit")
+    g.add_argument("--cpu-affinity", type=str, default=None, metavar="CPUS",
+                   help="run the service's threads (its own and zenoh's) on these CPUs only, a "
+                        "CPU list such as 1 or 0,2-3 (give the estimator a CPU of its own)")
     return parser
 
 
 def tuning_settings(args: argparse.Namespace) -> TuningSettings:
     """The settings of the flags of ``add_tuning_args`` (off when absent); raises ConfigError."""
-    return TuningSettings(getattr(args, "cpu_dma_latency_us", None), getattr(args, "rt_priority", None))
+    affinity = getattr(args, "cpu_affinity", None)
+    return TuningSettings(getattr(args, "cpu_dma_latency_us", None), getattr(args, "rt_priority", None),
+                          None if affinity is None else parse_cpu_list(affinity))
 
 
 class CpuLatencyRequest:
@@ -145,15 +182,42 @@ def set_rt_priority(priority: int) -> bool:
     return True
 
 
+def set_cpu_affinity(cpus: frozenset[int] | set[int]) -> bool:
+    """Pin every thread of this process to ``cpus``; the threads they start later
+    inherit it. False (and a warning) when some of them are not this process's to use
+    (``os.sched_getaffinity``: not there, or taken away by a cpuset)."""
+    allowed = os.sched_getaffinity(0)
+    missing = set(cpus) - allowed
+    if missing:
+        log.warning("cannot pin to CPUs %s: %s not available to this process (it may use %s); "
+                    "running unpinned", _cpu_list(cpus), _cpu_list(missing), _cpu_list(allowed))
+        return False
+    try:
+        for tid in os.listdir("/proc/self/task"):
+            with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
+                os.sched_setaffinity(int(tid), cpus)
+    except OSError as err:
+        log.warning("cannot pin to CPUs %s: %s; running unpinned", _cpu_list(cpus), err)
+        return False
+    log.info("all threads pinned to CPUs %s", _cpu_list(cpus))
+    return True
+
+
+def _cpu_list(cpus: frozenset[int] | set[int]) -> str:
+    return ",".join(str(c) for c in sorted(cpus))
+
+
 @contextlib.contextmanager
 def tuned(settings: TuningSettings) -> Iterator[None]:
     """Apply ``settings`` inside the block: the CPU latency request is held until it
-    ends, and every thread of the process is put under SCHED_FIFO (for the rest of
-    its life). Enter it before the zenoh session opens, so zenoh's threads inherit
-    the policy."""
+    ends, and every thread of the process is pinned and put under SCHED_FIFO (for
+    the rest of its life). Enter it before the zenoh session opens, so zenoh's
+    threads inherit both."""
     with contextlib.ExitStack() as stack:
         if settings.cpu_dma_latency_us is not None:
             stack.enter_context(CpuLatencyRequest(settings.cpu_dma_latency_us))
+        if settings.cpu_affinity is not None:
+            set_cpu_affinity(settings.cpu_affinity)
         if settings.rt_priority is not None:
             set_rt_priority(settings.rt_priority)
         yield
