@@ -20,6 +20,11 @@ Two configurations of the estimator and the controller (CONFIGS):
   the next is due (``--prewarm-ms 4``, common.prewarm), and both hold a CPU latency
   request and run their threads under SCHED_FIFO (common.tuning); the frame, wrench and
   bare publishers run under SCHED_FIFO too, as tuned camera and force services would.
+  With two CPUs or more the estimator runs on the last one (``--cpu-affinity``) and
+  the controller and the publishers on the others. This process, which is not part
+  of a rig, is left to the scheduler: pinned beside the controller, or pinned to the
+  estimator's CPU for the bare run and unpinned after, it made the published p50
+  0.2 to 0.4 ms worse (1.42 and 1.27 ms against 1.03 and 1.06 ms).
   Needs root; skipped (and said so) without it.
 
 In the same run, a bare zenoh publisher process (this file, ``bare``) puts 76,800-byte
@@ -38,6 +43,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import gc
+import os
 import signal
 import struct
 import sys
@@ -72,12 +78,17 @@ WARMUP_FRAMES = case.NEUTRAL_FRAMES + 20
 TARGET_P99_MS = 2.0  # issue 3's target for the published latency at 30 fps
 PROBE = Path(__file__).with_name("publish_probe.py")
 TUNING = ["--cpu-dma-latency-us", "0", "--rt-priority", "10"]
+_CPUS = sorted(os.sched_getaffinity(0))
+# tuned: the estimator on the last CPU, the controller and the publishers on the others (one CPU: none pinned)
+ESTIMATOR_CPUS, OTHER_CPUS = (str(_CPUS[-1]), ",".join(map(str, _CPUS[:-1]))) if len(_CPUS) > 1 else (None, None)
+ESTIMATOR_PIN = ["--cpu-affinity", ESTIMATOR_CPUS] if ESTIMATOR_CPUS else []
+OTHER_PIN = ["--cpu-affinity", OTHER_CPUS] if OTHER_CPUS else []
 CONFIGS = {  # name -> (estimator flags, controller flags)
     "default": ([], []),
-    "tuned": (["--alignment", "extrapolate", "--prewarm-ms", "4", *TUNING], TUNING),
+    "tuned": (["--alignment", "extrapolate", "--prewarm-ms", "4", *TUNING, *ESTIMATOR_PIN], [*TUNING, *OTHER_PIN]),
 }
 # the frame, wrench and bare publishers, as the camera and force services would run
-SOURCE_FLAGS = {"default": [], "tuned": ["--rt-priority", "10"]}
+SOURCE_FLAGS = {"default": [], "tuned": ["--rt-priority", "10", *OTHER_PIN]}
 
 
 # ---------------------------------------------------------------------------- publishers
@@ -293,6 +304,9 @@ def test_frame_to_command_latency(tmp_path: Path) -> None:
     for config in CONFIGS:
         if config not in configs:
             print(f"  {config}: skipped, needs root (a CPU latency request and SCHED_FIFO)")
+    if "tuned" in configs:
+        print(f"  tuned: the estimator on CPU {ESTIMATOR_CPUS}, the controller and the publishers on CPU {OTHER_CPUS}"
+              if ESTIMATOR_CPUS else "  tuned: one CPU, nothing pinned")
     targets = []  # the target as a figure, not an assertion: the p99 moves with the machine's noise
     for config, fps, wrench_hz, bare, run in rows:
         assert len(run.received) > 0.5 * (run.sent - WARMUP_FRAMES), (config, fps, wrench_hz, run)
