@@ -64,6 +64,7 @@ from common.tuning import (
     CpuLatencyRequest,
     add_tuning_args,
     cpu_latency_request_allowed,
+    cpu_list,
     rt_priority_allowed,
     tuned,
     tuning_settings,
@@ -80,7 +81,7 @@ PROBE = Path(__file__).with_name("publish_probe.py")
 TUNING = ["--cpu-dma-latency-us", "0", "--rt-priority", "10"]
 _CPUS = sorted(os.sched_getaffinity(0))
 # tuned: the estimator on the last CPU, the controller and the publishers on the others (one CPU: none pinned)
-ESTIMATOR_CPUS, OTHER_CPUS = (str(_CPUS[-1]), ",".join(map(str, _CPUS[:-1]))) if len(_CPUS) > 1 else (None, None)
+ESTIMATOR_CPUS, OTHER_CPUS = (cpu_list(_CPUS[-1:]), cpu_list(_CPUS[:-1])) if len(_CPUS) > 1 else (None, None)
 ESTIMATOR_PIN = ["--cpu-affinity", ESTIMATOR_CPUS] if ESTIMATOR_CPUS else []
 OTHER_PIN = ["--cpu-affinity", OTHER_CPUS] if OTHER_CPUS else []
 CONFIGS = {  # name -> (estimator flags, controller flags)

@@ -38,7 +38,7 @@ import logging
 import os
 import resource
 import struct
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 
 from common.errors import ConfigError
@@ -166,14 +166,21 @@ def current_cpu_latency_us(device: str = CPU_DMA_LATENCY) -> int:
         return int(struct.unpack("=i", f.read(4))[0])
 
 
+def _for_each_thread(apply: Callable[[int], None]) -> None:
+    """``apply(tid)`` for every thread of this process; one that ends meanwhile is
+    skipped. The threads they start later inherit a scheduling policy or affinity set
+    this way, so one sweep covers the process's life."""
+    for tid in os.listdir("/proc/self/task"):
+        with contextlib.suppress(ProcessLookupError):
+            apply(int(tid))
+
+
 def set_rt_priority(priority: int) -> bool:
     """Put every thread of this process under SCHED_FIFO at ``priority``; the threads
     they start later inherit it. False (and a warning) when the system refuses."""
     param = os.sched_param(priority)
     try:
-        for tid in os.listdir("/proc/self/task"):
-            with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
-                os.sched_setscheduler(int(tid), os.SCHED_FIFO, param)
+        _for_each_thread(lambda tid: os.sched_setscheduler(tid, os.SCHED_FIFO, param))
     except (OSError, AttributeError) as err:
         log.warning("cannot run under SCHED_FIFO at priority %s: %s (needs root, CAP_SYS_NICE or an "
                     "rtprio limit); running at normal priority", priority, err)
@@ -190,20 +197,19 @@ def set_cpu_affinity(cpus: frozenset[int] | set[int]) -> bool:
     missing = set(cpus) - allowed
     if missing:
         log.warning("cannot pin to CPUs %s: %s not available to this process (it may use %s); "
-                    "running unpinned", _cpu_list(cpus), _cpu_list(missing), _cpu_list(allowed))
+                    "running unpinned", cpu_list(cpus), cpu_list(missing), cpu_list(allowed))
         return False
     try:
-        for tid in os.listdir("/proc/self/task"):
-            with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
-                os.sched_setaffinity(int(tid), cpus)
+        _for_each_thread(lambda tid: os.sched_setaffinity(tid, cpus))
     except OSError as err:
-        log.warning("cannot pin to CPUs %s: %s; running unpinned", _cpu_list(cpus), err)
+        log.warning("cannot pin to CPUs %s: %s; running unpinned", cpu_list(cpus), err)
         return False
-    log.info("all threads pinned to CPUs %s", _cpu_list(cpus))
+    log.info("all threads pinned to CPUs %s", cpu_list(cpus))
     return True
 
 
-def _cpu_list(cpus: frozenset[int] | set[int]) -> str:
+def cpu_list(cpus: Iterable[int]) -> str:
+    """``cpus`` as a CPU list that ``--cpu-affinity`` reads back (``0,2,3``)."""
     return ",".join(str(c) for c in sorted(cpus))
 
 
