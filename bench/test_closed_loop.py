@@ -19,7 +19,7 @@ from services.sim.scenario_config import load_scenario
 
 pytestmark = pytest.mark.bench
 
-NOTES_SETTLING_S = {1.0: "12", 0.8: "15", 0.5: "24", 0.3: "> 34"}  # PHYSICS-NOTES (calc), load doubled
+NOTES_SETTLING_S = {1.0: "12", 0.8: "15", 0.5: "24", 0.3: "> 34"}  # docs/physics.md (calc), load doubled
 
 
 def _o(**kw):

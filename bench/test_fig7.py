@@ -14,7 +14,7 @@ the sweep), i.e. the step of a uniform quantiser with the same RMS error; the me
 (a constant bias, e.g. the template's own quantisation) is not resolution. For
 counting with an exactly known dot this is 1 px; here both ends are rounded.
 Also printed: the measured slope dS_y/d(delta) of the binary area imbalance
-divided by 2 px^2, the physics notes' definition (one pixel crossing the dividing
+divided by 2 px^2, the definition of docs/physics.md (one pixel crossing the dividing
 line changes S_y by 2 px^2; (calc) 2 a_m cos psi = 59, 74, 89 at a_m = 40, 50, 60).
 Noise-free images, and with noise sigma 2 grey levels for the eccentricity methods.
 

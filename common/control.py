@@ -6,7 +6,7 @@
 - ``normalized``: f_g <- f_g (1 + k_d (phi - phi_d)), the discrete form of
   d f_g/dt = k0 f_g (phi - phi_d); its loop gain k_d phi_d is independent of mu
   and load. With one sample of delay it is stable for k_d phi_d < 2, with two
-  for k_d phi_d < 1 (physics notes).
+  for k_d phi_d < 1 (docs/physics.md).
 
 - ``feedforward``: once phi is estimated, mu_hat = f_l / (phi f_n) is known
   too (f_n the measured normal force). It is filtered in the log domain, each

@@ -6,7 +6,7 @@ eccentricity) and the tangential force ``f_l``:
     alpha = 16 G a delta / ((6 - 3 nu) f_l) = [1 - (1 - phi)^(2/3)] / phi
 
 which runs from 2/3 (phi -> 0) to 1 (phi = 1) and is inverted by the physical
-root of eq. (8) in its numerically stable form (physics notes). Outside
+root of eq. (8) in its numerically stable form (docs/physics.md). Outside
 [2/3, 1] a measurement is not physical; it is flagged, never clamped.
 """
 
@@ -115,7 +115,7 @@ def phi_uncertainty(
     sigma_phi = sigma_alpha / (d alpha / d phi), the slope taken at phi - 2 sigma_phi
     (conservative: the curve flattens towards phi = 0). Near phi = 0 the slope is 1/9,
     so small loads (small delta, small f_l) give estimates worth little: this is
-    what lets a consumer weigh them (physics notes, "Conditioning").
+    what lets a consumer weigh them (docs/physics.md, "Conditioning").
     """
     if not (displacement_m > 0 and tangential_force_n > 0):
         return math.inf

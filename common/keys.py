@@ -1,4 +1,4 @@
-"""Key expressions of the wire contract (shared/CONTRACT.md).
+"""Key expressions of the wire contract (docs/contract.md).
 
 Every key is relative to the rig prefix ``slipgrip/<rig>/``; ``full_key`` adds it.
 Services speak in relative keys; only the transport and the recorder see full ones.

@@ -1,4 +1,4 @@
-"""The messages of the wire contract (shared/CONTRACT.md) and their msgpack codec.
+"""The messages of the wire contract (docs/contract.md) and their msgpack codec.
 
 One dataclass per message, with exactly the contract's field names. On the wire a
 message is a msgpack map with string keys and ``"v": 1``; ``encode`` writes it and

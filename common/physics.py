@@ -1,6 +1,6 @@
 """Contact mechanics of an elastic hemisphere on a rigid plate (Hertz, Cattaneo-Mindlin).
 
-The forms here follow ``shared/PHYSICS-NOTES.md``, not the paper where they
+The forms here follow ``docs/physics.md``, not the paper where they
 differ: the effective modulus adds compliances (erratum 1), the stick-zone
 traction is Cattaneo-Mindlin's (erratum 2), and the displacement bracket is
 ``1 - (1 - phi)^(2/3)`` (erratum 3).
@@ -21,7 +21,7 @@ from common.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
-#: Hertz theory assumes a << R; past this ratio the simulator warns (physics notes).
+#: Hertz theory assumes a << R; past this ratio the simulator warns (docs/physics.md).
 HERTZ_VALIDITY_RATIO = 0.3
 
 
@@ -136,7 +136,7 @@ def displacement_m(phi: float, mu: float, grip_force_n: float, finger: Finger) -
 def compliance_m_per_n(contact_radius_m: float, finger: Finger) -> float:
     """Small-load tangential compliance delta / f_l -> (2 - nu) / (8 G a), m/N.
 
-    The slope a compliance calibration measures (physics notes).
+    The slope a compliance calibration measures (docs/physics.md, "Conditioning").
     """
     return (2.0 - finger.poisson_ratio) / (8.0 * finger.shear_modulus_pa * contact_radius_m)
 

@@ -96,7 +96,7 @@ def test_id_outside_11_bits_is_rejected() -> None:
 
 
 def test_factory_base_id_collides_with_rpdo1_of_nodes_1_to_15_only() -> None:
-    # The factory base 0x20 (ATI manual, DEVICE-NOTES) puts the board on
+    # The factory base 0x20 (ATI manual, docs/devices.md) puts the board on
     # 0x200..0x20F: RPDO1 (0x200 + node) of nodes 1..15, and nothing of nodes 16..127.
     assert DEFAULT_BASE_ID == 0x20
     for node_id in range(1, 16):

@@ -1,4 +1,4 @@
-"""The grip-force laws: sign, limits, and the loop behaviour the physics notes predict."""
+"""The grip-force laws: sign, limits, and the loop behaviour docs/physics.md predicts."""
 
 import pytest
 

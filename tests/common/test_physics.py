@@ -1,4 +1,4 @@
-"""Contact physics against independent numbers (physics notes, closed forms, quadrature)."""
+"""Contact physics against independent numbers (docs/physics.md, closed forms, quadrature)."""
 
 import math
 

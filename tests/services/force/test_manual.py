@@ -1,7 +1,7 @@
 """The simulated board and the driver against the ATI manual's byte layouts.
 
 Every expected frame is written out as literal bytes from the layouts in
-../../../../shared/DEVICE-NOTES.md (ATI manual 9610-05-1030-04, 2019, sections
+docs/devices.md (ATI manual 9610-05-1030-04, 2019, sections
 7.1-7.3 and 8): identifier ``base << 4 | opcode``, big-endian data. Nothing
 here is derived from our own tables (services/force/netcanoem.py), so a wrong
 table fails these tests instead of agreeing with itself. The frames are real

@@ -178,7 +178,7 @@ def test_firmware_version_layout() -> None:
     assert (msg.arbitration_id, bytes(msg.data)) == ((BASE << 4) | 15, b"\x03\x02\x01\x07")
     version = protocol.decode_firmware(b"\x03\x02\x01\x07")
     assert version == FirmwareVersion(3, 2, 263) and str(version) == "3.2.263"
-    # counts per unit and unit codes from 3.7 (DEVICE-NOTES): 3.2 has neither
+    # counts per unit and unit codes from 3.7 (docs/devices.md): 3.2 has neither
     assert not version.reports_counts_per_unit and not version.reports_unit_codes
     assert FirmwareVersion(3, 7, 0).reports_counts_per_unit
     assert FirmwareVersion(3, 7, 0).reports_unit_codes
