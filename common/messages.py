@@ -519,7 +519,7 @@ def encode(msg: Message) -> bytes:
         # the cross-field rule on the values as decode will see them: the message
         # itself when every check returned its own value (plain Python values do)
         same = all(value is fields_now[name] for name, value in checked.items())
-        reason = (msg if same else cls(**checked))._check()  # type: ignore[arg-type]
+        reason = (msg if same else cls(**checked))._check()  # type: ignore[arg-type]  # keys are exactly the fields
         if reason is not None:
             raise _Bad(reason)
     except _Bad as err:

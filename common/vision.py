@@ -72,6 +72,8 @@ _DOT_APERTURE_PX = 2.0
 _DOT_ITERATIONS = 2
 
 Method = Literal["binary", "subpixel"]
+#: a binarisation threshold: "auto" (Otsu) or a fixed grey level 0-255
+Threshold = Literal["auto"] | int
 METHODS: tuple[str, ...] = ("binary", "subpixel")
 
 
@@ -206,7 +208,7 @@ def _dot_at_edge(filled: np.ndarray) -> bool:
 
 
 def _locate(
-    seg: np.ndarray, threshold: object, median_ksize: int, min_contrast: float
+    seg: np.ndarray, threshold: Threshold, median_ksize: int, min_contrast: float
 ) -> tuple[float, np.ndarray, np.ndarray | None]:
     """Median, binarise and find the largest bright outline of an image (or crop).
 
@@ -221,7 +223,7 @@ def _locate(
             )
         t, binary = cv2.threshold(med, 0, 1, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
     else:
-        t, binary = cv2.threshold(med, int(threshold), 1, cv2.THRESH_BINARY)  # type: ignore[call-overload]
+        t, binary = cv2.threshold(med, int(threshold), 1, cv2.THRESH_BINARY)
     contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     if not contours:
         return float(t), binary, None
@@ -239,7 +241,7 @@ class _Segmentation:
 
 def _segment(
     seg: np.ndarray,
-    threshold: object,
+    threshold: Threshold,
     median_ksize: int,
     min_contrast: float,
     min_contact_area_px: int,
@@ -336,7 +338,7 @@ def _find_dot(
 def _analyze(
     seg: np.ndarray,
     grey: np.ndarray,
-    threshold: object,
+    threshold: Threshold,
     method: str,
     median_ksize: int,
     edge_band_px: int,

@@ -10,15 +10,16 @@ import argparse
 import json
 import math
 import sys
+from typing import NoReturn
 
 from common.config import add_rig_args, rig_settings
 from common.errors import ConfigError, ContactImageError
 from common.estimation import estimate_slip
-from common.vision import analyze_contact, eccentricity, load_image
+from common.vision import Threshold, analyze_contact, eccentricity, load_image
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # type: ignore[override]
+    def error(self, message: str) -> NoReturn:
         raise ConfigError(message)
 
 
@@ -40,7 +41,7 @@ def _parse_force(text: str) -> tuple[float, float, float]:
         raise ConfigError(f"--force-n {text!r}: expected three numbers FX,FY,FZ") from err
     if len(values) != 3 or not all(math.isfinite(v) for v in values):
         raise ConfigError(f"--force-n {text!r}: expected three finite numbers FX,FY,FZ")
-    return values  # type: ignore[return-value]
+    return values
 
 
 def _finite_or_none(x: float) -> float | None:
@@ -52,10 +53,10 @@ def analyze(argv: list[str]) -> dict[str, object]:
     args = _parser().parse_args(argv)
     rig = rig_settings(args)
     force = _parse_force(args.force_n)
-    threshold: int | str = "auto" if rig.vision.threshold is None else rig.vision.threshold
+    threshold: Threshold = "auto" if rig.vision.threshold is None else rig.vision.threshold
     method = rig.vision.method
-    template = analyze_contact(load_image(args.template, "--template"), threshold, method)  # type: ignore[arg-type]
-    target = analyze_contact(load_image(args.image, "IMAGE"), threshold, method)  # type: ignore[arg-type]
+    template = analyze_contact(load_image(args.template, "--template"), threshold, method)
+    target = analyze_contact(load_image(args.image, "IMAGE"), threshold, method)
     ex, ey = eccentricity(target, template)
     a_m = target.contact_radius_px / rig.vision.pixels_per_m
     result = estimate_slip(ex, ey, a_m, math.hypot(force[0], force[1]), rig.finger, rig.vision.eccentricity)
