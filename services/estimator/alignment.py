@@ -20,6 +20,7 @@ import bisect
 import itertools
 import math
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass
 from enum import Enum
 
@@ -173,12 +174,17 @@ class WrenchBuffer:
             slope = sum((ti - t_mean) * (v - mean) for ti, v in zip(t, values, strict=True)) / stt
             return mean - slope * t_mean  # the line at t = 0, the stamp
 
-        force = tuple(at_stamp([s.force_n[k] for s in window]) for k in range(3))
-        torque = tuple(at_stamp([s.torque_nm[k] for s in window]) for k in range(3))
-        return Lookup.OK, Aligned(force, torque, stamp_ns - window[0].stamp_ns)  # type: ignore[arg-type]
+        force = _vec3(at_stamp([s.force_n[k] for s in window]) for k in range(3))
+        torque = _vec3(at_stamp([s.torque_nm[k] for s in window]) for k in range(3))
+        return Lookup.OK, Aligned(force, torque, stamp_ns - window[0].stamp_ns)
 
 
 def _blend(before: WrenchSample, after: WrenchSample, w: float, skew: int) -> Aligned:
-    force = tuple(b + w * (a - b) for b, a in zip(before.force_n, after.force_n, strict=True))
-    torque = tuple(b + w * (a - b) for b, a in zip(before.torque_nm, after.torque_nm, strict=True))
-    return Aligned(force, torque, skew)  # type: ignore[arg-type]
+    force = _vec3(b + w * (a - b) for b, a in zip(before.force_n, after.force_n, strict=True))
+    torque = _vec3(b + w * (a - b) for b, a in zip(before.torque_nm, after.torque_nm, strict=True))
+    return Aligned(force, torque, skew)
+
+
+def _vec3(values: Iterable[float]) -> tuple[float, float, float]:
+    x, y, z = values  # ValueError unless exactly three
+    return x, y, z

@@ -370,10 +370,15 @@ def save(path: str | os.PathLike[str], reg: RegisteredTemplate, rig: RigSettings
         raise
 
 
+def _quadrants(values: Any) -> tuple[float, float, float, float]:
+    s1, s2, s3, s4 = (float(q) for q in values)  # ValueError unless exactly four
+    return s1, s2, s3, s4
+
+
 def _measurement(d: Mapping[str, Any]) -> ContactMeasurement:
     return ContactMeasurement(
         area_px=float(d["area_px"]), sx=float(d["sx"]), sy=float(d["sy"]),
-        quadrants_px=tuple(float(q) for q in d["quadrants_px"]),  # type: ignore[arg-type]
+        quadrants_px=_quadrants(d["quadrants_px"]),
         contact_radius_px=float(d["contact_radius_px"]),
         dot_px=(float(d["dot_px"][0]), float(d["dot_px"][1])),
         centroid_px=(float(d["centroid_px"][0]), float(d["centroid_px"][1])),
