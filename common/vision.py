@@ -45,13 +45,14 @@ import logging
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 import cv2
 import numpy as np
 
 from common import subpixel
-from common.errors import ContactImageError
+from common.errors import ConfigError, ContactImageError
 
 __all__ = [
     "ContactMeasurement",
@@ -433,10 +434,6 @@ def load_image(path: str, what: str = "image", grey: bool = False) -> np.ndarray
     Raises ConfigError naming ``what`` and the path: no such file, or not an
     image OpenCV can read.
     """
-    from pathlib import Path
-
-    from common.errors import ConfigError
-
     if not Path(path).is_file():
         raise ConfigError(f"{what} {path}: no such file")
     image = cv2.imread(path, cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_UNCHANGED)
