@@ -11,8 +11,11 @@ Three parts:
   (its config file and the ``CAN_INTERFACE`` / ``CAN_CHANNEL`` /
   ``CAN_BITRATE`` environment variables), so SocketCAN ``can0``/``vcan0``
   works unchanged;
-- :class:`LoopbackCanServer`: a python-can-remote server on 127.0.0.1, the
-  CAN bus shared by separate processes on a machine without vcan.
+- the CAN bus shared by separate processes on a machine without vcan:
+  :class:`LoopbackCanBus`, python-can's ``udp_multicast`` wire format kept to the
+  loopback interface (:class:`LoopbackUdpBus`; no server process, each frame one
+  datagram), and :class:`LoopbackCanServer`, a python-can-remote server on
+  127.0.0.1 (a process that relays each frame over WebSockets).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import contextlib
 import http.client
 import logging
 import os
+import socket
 import subprocess
 import sys
 import tempfile
@@ -32,6 +36,11 @@ from types import TracebackType
 from typing import IO, Any
 
 import can
+from can.interfaces.udp_multicast.bus import (
+    SO_TIMESTAMPNS,
+    GeneralPurposeUdpMulticastBus,
+    UdpMulticastBus,
+)
 
 from common.children import die_with_parent
 from common.errors import ConfigError, DeviceError
@@ -199,7 +208,14 @@ def open_bus(settings: CanSettings | argparse.Namespace, **kwargs: Any) -> can.B
     if settings.bitrate is not None:
         config["bitrate"] = settings.bitrate
     try:
-        bus = can.Bus(**config)
+        if settings.interface == LOOPBACK_UDP_INTERFACE:
+            if settings.channel is None:
+                raise ValueError(f"interface {LOOPBACK_UDP_INTERFACE} needs a channel GROUP:PORT")
+            config.pop("interface")
+            config.pop("bitrate", None)  # a datagram has no bit rate
+            bus: can.BusABC = LoopbackUdpBus(**config)
+        else:
+            bus = can.Bus(**config)
     except (can.CanError, ValueError, OSError, ImportError) as err:
         raise DeviceError(
             f"cannot open CAN bus (interface={settings.interface!r}, "
@@ -211,6 +227,232 @@ def open_bus(settings: CanSettings | argparse.Namespace, **kwargs: Any) -> can.B
 
 
 # --- the loopback bus ----------------------------------------------------------------
+
+#: The ``--can-interface`` of :class:`LoopbackUdpBus` (``open_bus`` knows it; python-can does not).
+LOOPBACK_UDP_INTERFACE = "udp_loopback"
+#: The multicast group of the loopback buses: organisation-local scope (239.255/16), and
+#: never sent beyond this host anyway (TTL 0, loopback interface only). Buses differ by port.
+LOOPBACK_UDP_GROUP = "239.255.74.16"
+_LOOPBACK_ADDRESS = "127.0.0.1"
+# IP_MULTICAST_ALL (linux/in.h), absent from Python's socket module: 0 = deliver to this
+# socket only the groups it joined itself, on the interface it joined them on
+_IP_MULTICAST_ALL = 49
+
+
+def parse_loopback_channel(channel: str) -> tuple[str, int]:
+    """``"GROUP:PORT"`` -> (group, port). Raises ``ValueError`` unless GROUP is an IPv4
+    multicast address (224.0.0.0/4) and 1 <= PORT <= 65535."""
+    group, sep, port_text = channel.rpartition(":")
+    try:
+        port = int(port_text)
+        packed = socket.inet_aton(group) if sep else b""
+    except (ValueError, OSError):
+        packed, port = b"", 0
+    if len(packed) != 4 or not 224 <= packed[0] <= 239 or not 1 <= port <= 65535:
+        raise ValueError(
+            f"{LOOPBACK_UDP_INTERFACE} channel {channel!r}: expected GROUP:PORT with an IPv4 "
+            f"multicast group, e.g. {LOOPBACK_UDP_GROUP}:43113"
+        )
+    return group, port
+
+
+class _LoopbackMulticast(GeneralPurposeUdpMulticastBus):
+    """python-can's multicast socket handler with its sockets on the loopback interface only.
+
+    Receiving: bound to ``(group, port)``, the group joined on 127.0.0.1 only, with
+    ``IP_MULTICAST_ALL`` off (no datagram of a group joined elsewhere on the host) and,
+    where the kernel allows it, ``SO_BINDTODEVICE lo``. Sending: a second socket bound to
+    127.0.0.1, multicast out of 127.0.0.1 with TTL 0 (a datagram with TTL 0 leaves no
+    host) and multicast loopback on. Every member receives its own datagrams as well
+    (the kernel loops them back to every socket of the group); they carry the sending
+    socket's address and are dropped, so a bus, as on CAN, does not hear itself.
+    """
+
+    def __init__(self, group: str, port: int) -> None:
+        self._send_socket = self._create_send_socket()
+        self._own_address = self._send_socket.getsockname()
+        try:
+            super().__init__(group, port, hop_limit=0)
+        except can.CanInitializationError:
+            self._send_socket.close()
+            raise
+
+    @staticmethod
+    def _bind_to_loopback_device(sock: socket.socket) -> bool:
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_BINDTODEVICE, b"lo")
+        except (OSError, AttributeError):  # needs CAP_NET_RAW on older kernels; not on macOS
+            return False
+        return True
+
+    def _create_send_socket(self) -> socket.socket:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+            sock.setsockopt(
+                socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(_LOOPBACK_ADDRESS)
+            )
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+            self._bind_to_loopback_device(sock)
+            sock.bind((_LOOPBACK_ADDRESS, 0))
+        except OSError as err:
+            sock.close()
+            raise can.CanInitializationError("could not open the loopback send socket") from err
+        return sock
+
+    def _create_socket(self, address_family: socket.AddressFamily) -> socket.socket:
+        # called by GeneralPurposeUdpMulticastBus.__init__: the receiving socket
+        if address_family != socket.AF_INET:
+            raise OSError(f"the loopback bus is IPv4 only, not {address_family!r}")
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            if hasattr(socket, "SO_REUSEPORT"):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            self._bind_to_loopback_device(sock)
+            if sys.platform.startswith("linux"):
+                sock.setsockopt(socket.IPPROTO_IP, _IP_MULTICAST_ALL, 0)
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+                self.timestamp_nanosecond = True
+            except OSError:
+                self.timestamp_nanosecond = False
+            sock.bind((self.group, self.port))  # this group's datagrams only
+            membership = socket.inet_aton(self.group) + socket.inet_aton(_LOOPBACK_ADDRESS)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, membership)
+        except OSError:
+            sock.close()
+            raise
+        return sock
+
+    def send(self, data: bytes, timeout: float | None = None) -> None:
+        try:
+            sent = self._send_socket.sendto(data, (self.group, self.port))
+        except OSError as err:
+            raise can.CanOperationError("failed to send on the loopback bus") from err
+        if sent < len(data):
+            raise can.CanOperationError(f"sent {sent} of {len(data)} bytes on the loopback bus")
+
+    def recv(self, timeout: float | None = None) -> tuple[bytes, Any, float] | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            result = super().recv(timeout)
+            if result is None or result[1] != self._own_address:
+                return result
+            if deadline is not None:  # our own datagram: wait on for the rest of the time
+                timeout = max(0.0, deadline - time.monotonic())
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        with contextlib.suppress(OSError):
+            self._send_socket.close()
+
+
+class LoopbackUdpBus(UdpMulticastBus):
+    """A CAN bus between processes of one host: python-can's ``udp_multicast`` bus
+    (its msgpack frames, kernel receive stamps, filters in Python) with its sockets
+    kept to the loopback interface (:class:`_LoopbackMulticast`).
+
+    ``channel`` is ``"GROUP:PORT"`` (:func:`parse_loopback_channel`). Every bus on
+    the same group and port sees the frames the others send, not its own; nothing
+    reaches another host. ``fd`` (default False) allows CAN FD frames. Raises
+    ``ValueError`` for a bad channel, ``can.CanInitializationError`` when the
+    sockets cannot be opened.
+    """
+
+    def __init__(
+        self,
+        channel: str,
+        can_filters: can.typechecking.CanFilters | None = None,
+        fd: bool = False,
+        receive_own_messages: bool = False,
+        **kwargs: Any,
+    ) -> None:
+        group, port = parse_loopback_channel(channel)
+        if receive_own_messages:
+            raise can.CanInterfaceNotImplementedError("the loopback bus does not receive its own frames")
+        # UdpMulticastBus.__init__ is left out on purpose: it binds every interface and
+        # joins the group on the default one (a real network); its send, receive and
+        # unpacking are kept
+        can.BusABC.__init__(self, channel, can_filters=can_filters, **kwargs)
+        self._multicast = _LoopbackMulticast(group, port)
+        self._can_protocol = can.CanProtocol.CAN_FD if fd else can.CanProtocol.CAN_20
+        self.channel_info = f"{LOOPBACK_UDP_INTERFACE} {group}:{port} (loopback only, TTL 0)"
+
+
+def free_loopback_udp_port() -> int:
+    """A UDP port free on 127.0.0.1 now (the kernel's choice; free until someone takes it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind((_LOOPBACK_ADDRESS, 0))
+        return int(sock.getsockname()[1])
+
+
+class LoopbackCanBus:
+    """A CAN bus for separate processes of this host, with no process behind it:
+    :class:`LoopbackUdpBus` on ``LOOPBACK_UDP_GROUP`` and a free port.
+
+    The same surface as :class:`LoopbackCanServer` (``start``, ``stop``, ``channel``,
+    ``settings``, ``args``, a context manager), so a caller can take either::
+
+        with LoopbackCanBus() as bus:
+            can_bus = open_bus(bus.settings)
+
+    ``start()`` only chooses the port (buses of concurrent runs differ by port);
+    there is nothing to stop but the name.
+    """
+
+    interface = LOOPBACK_UDP_INTERFACE
+    pid = None  # no process
+
+    def __init__(self, port: int | None = None, *, group: str = LOOPBACK_UDP_GROUP) -> None:
+        parse_loopback_channel(f"{group}:{port or 1}")  # raises ValueError when bad
+        self._requested_port = port
+        self.group = group
+        self.port: int | None = None
+
+    @property
+    def channel(self) -> str:
+        """The channel of the bus, ``GROUP:PORT``."""
+        if self.port is None:
+            raise RuntimeError("LoopbackCanBus is not started; call start() first")
+        return f"{self.group}:{self.port}"
+
+    @property
+    def settings(self) -> CanSettings:
+        """:class:`CanSettings` for :func:`open_bus`."""
+        return CanSettings(interface=self.interface, channel=self.channel)
+
+    @property
+    def args(self) -> list[str]:
+        """The flags a service takes to join this bus."""
+        return ["--can-interface", self.interface, "--can-channel", self.channel]
+
+    @property
+    def is_running(self) -> bool:
+        return self.port is not None
+
+    def start(self) -> LoopbackCanBus:
+        """Choose the port; returns self."""
+        if self.port is not None:
+            raise RuntimeError("LoopbackCanBus already started")
+        self.port = self._requested_port or free_loopback_udp_port()
+        log.info("loopback CAN bus on udp %s:%s (loopback only)", self.group, self.port)
+        return self
+
+    def stop(self) -> None:
+        """Forget the port (idempotent)."""
+        self.port = None
+
+    def __enter__(self) -> LoopbackCanBus:
+        return self.start()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop()
 
 
 def _is_can_remote_server(port: int) -> bool:

@@ -1,8 +1,9 @@
 """A scenario in real time with every process: the multi-process path of ``slipgrip scenario``.
 
 Start order, and why:
-1. a zenoh router and two loopback CAN buses (one per device, so the pure-Python
-   bus server relays each frame to two clients only);
+1. a zenoh router and two loopback CAN buses, one per device
+   (``common.canbus.LoopbackCanBus``: UDP multicast on the loopback interface, no
+   process; a device's frames reach the one client of its bus);
 2. the rig (world, simulated force board, simulated drive), holding its
    scenario clock, and the recorder, so it hears everything that follows;
 3. the force service, which tares on its first samples: the finger is not
@@ -33,6 +34,8 @@ from pathlib import Path
 import zenoh
 
 from common import keys
+from common.access import default_credentials_path, ensure_credentials
+from common.canbus import LoopbackCanBus
 from common.errors import SlipgripError
 from common.messages import Estop, MotorState, SimTruth, SlipEstimate, decode, encode
 from common.runtime import MSGPACK, query
@@ -161,10 +164,11 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
     log_dir = out_mcap.with_name(out_mcap.stem + "-logs")
     watch = _Watch()
     stop = threading.Event()
-    with ProcessGroup(log_dir=log_dir) as group:
+    # access control on, as under slipgrip up: the rig's credentials (made on first use)
+    credentials = ensure_credentials(default_credentials_path(keys.DEFAULT_RIG)).path
+    with ProcessGroup(log_dir=log_dir, credentials=credentials) as group:
         group.start_router()
-        force_bus = group.can_server("force-bus")
-        motor_bus = group.can_server("motor-bus")
+        force_bus, motor_bus = LoopbackCanBus().start(), LoopbackCanBus().start()
         group.start("sim", "services.sim", [
             *_rig_args(scn), "--devices", "can", "--start-on-query",
             "--force-can-interface", force_bus.interface, "--force-can-channel", force_bus.channel,
