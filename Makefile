@@ -24,7 +24,18 @@ test: lint
 test-all: lint
 	$(BIN)/python -m pytest -q -m ''
 
-bench: $(STAMP)
+# The dora-rs peer of bench/test_pipeline_latency.py runs in a venv of its own, with the
+# project's dependencies pinned to the versions of .venv and dora-rs 1.1 beside them.
+DORA_VENV := bench/dora/.venv
+DORA_STAMP := $(DORA_VENV)/.installed
+
+$(DORA_STAMP): $(STAMP)
+	test -x $(DORA_VENV)/bin/python || $(PY) -m venv $(DORA_VENV)
+	$(BIN)/python -m pip freeze --exclude-editable | grep -v '^-e' > $(DORA_VENV)/requirements.txt
+	$(DORA_VENV)/bin/python -m pip install -q -r $(DORA_VENV)/requirements.txt 'dora-rs==1.1.*' 'dora-rs-cli==1.1.*'
+	touch $(DORA_STAMP)
+
+bench: $(STAMP) $(DORA_STAMP)
 	$(BIN)/python -m pytest -q -s -m bench -p no:cacheprovider bench
 
 demo: $(STAMP)

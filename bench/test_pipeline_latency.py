@@ -57,6 +57,9 @@ import numpy as np
 import pytest
 import zenoh
 
+from bench import results
+from bench.dora.dataflow import dora_cli, dora_env, write_dataflow
+from bench.proc_cpu import CpuSampler
 from common import keys
 from common.messages import CurrentCommand, Frame, SlipEstimate, decode, encode
 from common.transport import add_common_args, zenoh_config, zenoh_config_from_args
@@ -75,7 +78,11 @@ from tests.services.pipeline import case
 FRAME_BYTES = 320 * 240
 LOADED_K = case.NEUTRAL_FRAMES + 30  # one second into the ramp: phi 0.35
 DURATION_S = {30.0: 30.0, 200.0: 4.0}  # 870 and 770 frames, for a steadier p99
+if os.environ.get("SLIPGRIP_BENCH_DURATION_S"):  # a short run (a check of the code, not a figure)
+    DURATION_S = dict.fromkeys(DURATION_S, float(os.environ["SLIPGRIP_BENCH_DURATION_S"]))
 WARMUP_FRAMES = case.NEUTRAL_FRAMES + 20
+FPS = tuple(float(x) for x in os.environ.get("SLIPGRIP_BENCH_FPS", "30,200").split(","))  # a subset of DURATION_S
+WRENCH_HZ = tuple(float(x) for x in os.environ.get("SLIPGRIP_BENCH_WRENCH_HZ", "500,1000").split(","))
 TARGET_P99_MS = 2.0  # issue 3's target for the published latency at 30 fps
 PROBE = Path(__file__).with_name("publish_probe.py")
 TUNING = ["--cpu-dma-latency-us", "0", "--rt-priority", "10"]
@@ -211,9 +218,58 @@ class _Run:
     published: list[int]  # ... -> that command's publication by the controller, ns
     estimates: list[int]  # frame stamp -> SlipEstimate received here, ns
     sent: int  # frames sent
+    cpu_wall_s: float = 0.0  # the steady-state window the CPU was taken over
+    cpu_s: dict[str, float] | None = None  # CPU seconds per process in that window
+
+    def cpu_per_frame_ms(self, fps: float) -> float:
+        """The chain's CPU (every process but the bench's own sink) per frame, ms."""
+        chain = sum(v for k, v in (self.cpu_s or {}).items() if k not in NOT_CHAIN)
+        return 1e3 * chain / (self.cpu_wall_s * fps) if self.cpu_wall_s > 0 else float("nan")
+
+    def cpu_cores(self) -> dict[str, float]:
+        """Each process's share of one core over the window."""
+        return {k: v / self.cpu_wall_s for k, v in (self.cpu_s or {}).items()} if self.cpu_wall_s > 0 else {}
 
 
-def _pipeline(manager: ProcessManager, endpoint: str, fps: float, wrench_hz: float, config: str, tmp: Path) -> _Run:
+NOT_CHAIN = {"dora-sink"}  # the dora counterpart of this process's subscribers
+
+
+def _latencies(slips: list[tuple[int, bytes]], commands_raw: list[tuple[int, bytes]],
+               published_lines: list[str], sent: int) -> _Run:
+    """Latencies of frame-caused commands past the warm-up, from what was noted."""
+    slip_stamps: dict[int, int] = {}  # stamp -> frame_seq
+    slip_latency: list[int] = []
+    for recv_ns, payload in slips:
+        e = decode(payload, SlipEstimate)
+        slip_stamps[e.stamp_ns] = e.frame_seq
+        if e.frame_seq >= WARMUP_FRAMES:
+            slip_latency.append(recv_ns - e.stamp_ns)
+    commands = [(recv_ns, decode(payload, CurrentCommand).cause_stamp_ns) for recv_ns, payload in commands_raw]
+    received = [recv - cause for recv, cause in commands if slip_stamps.get(cause, -1) >= WARMUP_FRAMES]
+    published = []
+    for line in published_lines:
+        t_ns, payload = line.split()
+        cause = decode(bytes.fromhex(payload), CurrentCommand).cause_stamp_ns
+        if slip_stamps.get(cause, -1) >= WARMUP_FRAMES:
+            published.append(int(t_ns) - cause)
+    return _Run(received, published, slip_latency, sent)
+
+
+def _steady_window(slips: list[tuple[int, bytes]]) -> tuple[int, int]:
+    """CLOCK_REALTIME window of the measured frames: the first past the warm-up to the last."""
+    stamps = sorted(e.stamp_ns for e in (decode(p, SlipEstimate) for _, p in slips) if e.frame_seq >= WARMUP_FRAMES)
+    return stamps[0], stamps[-1]
+
+
+def _take_cpu(run: _Run, sampler: CpuSampler, window: tuple[int, int]) -> None:
+    try:
+        run.cpu_wall_s, run.cpu_s = sampler.between(*window)
+    except ValueError:  # too short a window for two samples (a very short run)
+        run.cpu_wall_s, run.cpu_s = 0.0, {}
+
+
+def _pipeline(manager: ProcessManager, endpoint: str, fps: float, wrench_hz: float, config: str, tmp: Path,
+              sampler: CpuSampler) -> _Run:
     rig = f"b{uuid.uuid4().hex[:10]}"
     count = int(DURATION_S[fps] * fps)
     # The callbacks only note the time and keep the bytes (decoded after the run): this
@@ -236,20 +292,24 @@ def _pipeline(manager: ProcessManager, endpoint: str, fps: float, wrench_hz: flo
         return got
 
     common = ["--rig", rig, "--connect", endpoint, "--log-level", "WARNING"]
+    env = {"XDG_STATE_HOME": str(tmp)}  # the estimator's template store: not the user's
     published_log = tmp / f"published-{rig}.txt"
     with _quiet_collector(), zenoh.open(loopback_config(connect=[endpoint])) as session:
         subs = [session.declare_subscriber(keys.full_key(rig, keys.SLIP), on_slip),
                 session.declare_subscriber(keys.full_key(rig, keys.CURRENT_CMD), on_cmd)]
         estimator_flags, controller_flags = CONFIGS[config]
-        procs = [manager.python("-m", "services.estimator", *common, *estimator_flags, name="estimator"),
+        procs = [manager.python("-m", "services.estimator", *common, *estimator_flags, name="estimator", env=env),
                  manager.python(str(PROBE), str(published_log), keys.CURRENT_CMD, "-m", "services.controller",
                                 *common, *controller_flags, name="controller"),
                  manager.python("-m", "tests.services.pipeline.wrench_publisher", *common,
                                 "--rate-hz", str(wrench_hz), "--constant-scene-s", str(LOADED_K / case.FPS),
                                 *SOURCE_FLAGS[config], name="wrench")]
+        for p in procs:
+            sampler.add(p.pid)
         wait_until(lambda: {"estimator", "controller", "wrench_publisher"} <= alive(), 30.0, 0.1,
                    what="services alive")
         frames = _publisher(manager, "frames", rig, endpoint, fps, count, config)
+        sampler.add(frames.pid)
         assert frames.wait(DURATION_S[fps] + 30) == 0, frames.output()
         wait_until(lambda: len(slips) >= count - 1, 10.0, what="an estimate per frame")
         last_stamp = decode(slips[-1][1], SlipEstimate).stamp_ns  # the controller answers each
@@ -259,72 +319,143 @@ def _pipeline(manager: ProcessManager, endpoint: str, fps: float, wrench_hz: flo
             assert p.stop(signal.SIGINT) == 0, p.output()
         for s in subs:
             s.undeclare()
-    slip_stamps: dict[int, int] = {}  # stamp -> frame_seq
-    slip_latency: list[int] = []
-    for recv_ns, payload in slips:
-        e = decode(payload, SlipEstimate)
-        slip_stamps[e.stamp_ns] = e.frame_seq
-        if e.frame_seq >= WARMUP_FRAMES:
-            slip_latency.append(recv_ns - e.stamp_ns)
-    commands = [(recv_ns, decode(payload, CurrentCommand).cause_stamp_ns) for recv_ns, payload in commands_raw]
-    received = [recv - cause for recv, cause in commands if slip_stamps.get(cause, -1) >= WARMUP_FRAMES]
-    published = []
-    for line in published_log.read_text().splitlines():
-        t_ns, payload = line.split()
-        cause = decode(bytes.fromhex(payload), CurrentCommand).cause_stamp_ns
-        if slip_stamps.get(cause, -1) >= WARMUP_FRAMES:
-            published.append(int(t_ns) - cause)
-    return _Run(received, published, slip_latency, count)
+    run = _latencies(slips, commands_raw, published_log.read_text().splitlines(), count)
+    _take_cpu(run, sampler, _steady_window(slips))
+    return run
+
+
+def _dora(manager: ProcessManager, fps: float, wrench_hz: float, tmp: Path) -> _Run:
+    """The same chain as dora-rs nodes (bench/dora): ``dora run`` of its dataflow."""
+    cli = dora_cli()
+    assert cli is not None
+    count = int(DURATION_S[fps] * fps)
+    out = tmp / f"dora-{uuid.uuid4().hex[:8]}"
+    out.mkdir()
+    dataflow = write_dataflow(out / "dataflow.yml", fps=fps, count=count, wrench_hz=wrench_hz, loaded_k=LOADED_K,
+                              constant_scene_s=LOADED_K / case.FPS, out_dir=out)
+    with CpuSampler() as sampler:
+        proc = manager.start([str(cli), "run", str(dataflow)], name="dora", env=dora_env())
+        sampler.add(proc.pid)
+        code = proc.wait(DURATION_S[fps] + 180)  # the nodes' start-up (imports, numba) included
+        assert code == 0, proc.output()[-4000:]
+    slips: list[tuple[int, bytes]] = []
+    commands_raw: list[tuple[int, bytes]] = []
+    for line in (out / "received.txt").read_text().splitlines():
+        name, t_ns, payload = line.split()
+        (slips if name == "slip" else commands_raw).append((int(t_ns), bytes.fromhex(payload)))
+    run = _latencies(slips, commands_raw, (out / "published.txt").read_text().splitlines(), count)
+    _take_cpu(run, sampler, _steady_window(slips))
+    return run
+
+
+def _router(manager: ProcessManager, endpoint: str) -> object:
+    """A zenoh router process on ``endpoint``, as ``slipgrip up`` starts one."""
+    router = manager.python("-m", "common.transport", "--listen", endpoint, "--log-level", "WARNING", name="router")
+
+    def accepting() -> bool:
+        import socket
+
+        assert router.alive, router.output()
+        host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+        with socket.socket() as sock:
+            return sock.connect_ex((host, int(port))) == 0
+
+    wait_until(accepting, 20.0, 0.05, what="the router listening")
+    return router
+
+
+def _figures(run: _Run, fps: float) -> dict[str, object]:
+    u50, u99 = _p50_p99_ms(run.published)
+    r50, r99 = _p50_p99_ms(run.received)
+    e50, e99 = _p50_p99_ms(run.estimates)
+    return {"n": len(run.published), "published_p50_ms": u50, "published_p99_ms": u99,
+            "received_p50_ms": r50, "received_p99_ms": r99, "estimate_p50_ms": e50, "estimate_p99_ms": e99,
+            "cpu_per_frame_ms": run.cpu_per_frame_ms(fps), "cpu_window_s": run.cpu_wall_s,
+            "cpu_cores_by_process": run.cpu_cores()}
 
 
 @pytest.mark.bench
-@pytest.mark.timeout(900)  # about 4 minutes of runs: over the suite's 300 s default on a slow day
+@pytest.mark.timeout(1500)  # about 8 minutes of runs (dora's node start-up included): over the 300 s default
 def test_frame_to_command_latency(tmp_path: Path) -> None:
     manager = ProcessManager(tmp_path)
     endpoint = f"tcp/127.0.0.1:{find_free_port()}"
     configs = [c for c in CONFIGS if c == "default" or (cpu_latency_request_allowed() and rt_priority_allowed())]
+    with_dora = dora_cli() is not None
     rows = []
     try:
-        with zenoh.open(loopback_config(listen=[endpoint], mode="router")):
-            for config in configs:
-                for fps in (30.0, 200.0):
-                    with contextlib.ExitStack() as tuning:
-                        if config == "tuned":
-                            tuning.enter_context(CpuLatencyRequest(0))  # the bare floor, tuned alike
-                        bare = _bare(manager, endpoint, fps, config)
-                    for wrench_hz in (500.0, 1000.0):
-                        run = _pipeline(manager, endpoint, fps, wrench_hz, config, tmp_path)
-                        rows.append((config, fps, wrench_hz, bare, run))
+        router = _router(manager, endpoint)
+        for config in configs:
+            for fps in FPS:
+                with contextlib.ExitStack() as tuning:
+                    if config == "tuned":
+                        tuning.enter_context(CpuLatencyRequest(0))  # the bare floor, tuned alike
+                    bare = _bare(manager, endpoint, fps, config)
+                for wrench_hz in WRENCH_HZ:
+                    with CpuSampler([router.pid]) as sampler:  # type: ignore[attr-defined]
+                        run = _pipeline(manager, endpoint, fps, wrench_hz, config, tmp_path, sampler)
+                    peer = _dora(manager, fps, wrench_hz, tmp_path) if config == "default" and with_dora else None
+                    rows.append((config, fps, wrench_hz, bare, run, peer))
     finally:
         for p in manager.started:
             p.kill()
     print()
     print("frame stamp -> CurrentCommand published by the controller / received here (estimator +")
-    print("controller processes, loopback zenoh), vs bare zenoh 76,800 B publisher -> subscriber, same")
-    print("rate, same run, same tuning; estimate: frame stamp -> SlipEstimate received here")
+    print("controller processes, a zenoh router process on loopback), vs bare zenoh 76,800 B publisher ->")
+    print("subscriber through that router, same rate, same run, same tuning; estimate: frame stamp ->")
+    print("SlipEstimate received here; dora: the same chain as dora-rs 1.1 nodes (bench/dora), same run;")
+    print("CPU: every process of the chain (sources, router or dora daemon, estimator, controller) per frame")
     for config in CONFIGS:
         if config not in configs:
             print(f"  {config}: skipped, needs root (a CPU latency request and SCHED_FIFO)")
+    if not with_dora:
+        print("  dora: skipped, no bench/dora/.venv (`make bench` makes it)")
     if "tuned" in configs:
         print(f"  tuned: the estimator on CPU {ESTIMATOR_CPUS}, the controller and the publishers on CPU {OTHER_CPUS}"
               if ESTIMATOR_CPUS else "  tuned: one CPU, nothing pinned")
     targets = []  # the target as a figure, not an assertion: the p99 moves with the machine's noise
-    for config, fps, wrench_hz, bare, run in rows:
-        assert len(run.received) > 0.5 * (run.sent - WARMUP_FRAMES), (config, fps, wrench_hz, run)
-        assert len(run.published) >= len(run.received), (len(run.published), len(run.received))
+    figures: list[dict[str, object]] = []
+    for config, fps, wrench_hz, bare, run, peer in rows:
+        for chain in (run, peer):
+            if chain is not None:
+                assert len(chain.received) > 0.5 * (chain.sent - WARMUP_FRAMES), (config, fps, wrench_hz, chain)
+                assert len(chain.published) >= len(chain.received), (len(chain.published), len(chain.received))
         b50, b99 = _p50_p99_ms(bare)
-        u50, u99 = _p50_p99_ms(run.published)
-        r50, r99 = _p50_p99_ms(run.received)
-        e50, e99 = _p50_p99_ms(run.estimates)
+        row: dict[str, object] = {"config": config, "fps": fps, "wrench_hz": wrench_hz,
+                                  "bare": {"n": len(bare), "p50_ms": b50, "p99_ms": b99}, "ours": _figures(run, fps)}
+        ours = row["ours"]
+        assert isinstance(ours, dict)
+        u50, u99 = ours["published_p50_ms"], ours["published_p99_ms"]
         print(f"  {config:7s} {fps:3.0f} fps, wrench {wrench_hz:4.0f} Hz (n={len(run.published)}): published "
-              f"p50 {u50:.2f} p99 {u99:.2f} ms | received p50 {r50:.2f} p99 {r99:.2f} ms | estimate p50 "
-              f"{e50:.2f} p99 {e99:.2f} ms | bare p50 {b50:.2f} p99 {b99:.2f} ms | published/bare p50 "
-              f"{u50 / b50:.1f}x p99 {u99 / b99:.1f}x")
+              f"p50 {u50:.2f} p99 {u99:.2f} ms | received p50 {ours['received_p50_ms']:.2f} p99 "
+              f"{ours['received_p99_ms']:.2f} ms | estimate p50 {ours['estimate_p50_ms']:.2f} p99 "
+              f"{ours['estimate_p99_ms']:.2f} ms | CPU {ours['cpu_per_frame_ms']:.2f} ms/frame | bare p50 "
+              f"{b50:.2f} p99 {b99:.2f} ms | published/bare p50 {u50 / b50:.1f}x p99 {u99 / b99:.1f}x")
+        if peer is not None:
+            theirs = _figures(peer, fps)
+            row["dora"] = theirs
+            d50, d99 = theirs["published_p50_ms"], theirs["published_p99_ms"]
+            assert isinstance(d50, float) and isinstance(d99, float)
+            row["ours_over_dora_p50"], row["ours_over_dora_p99"] = u50 / d50, u99 / d99
+            row["ours_over_dora_cpu"] = run.cpu_per_frame_ms(fps) / peer.cpu_per_frame_ms(fps)
+            print(f"  {'dora':7s} {fps:3.0f} fps, wrench {wrench_hz:4.0f} Hz (n={len(peer.published)}): published "
+                  f"p50 {d50:.2f} p99 {d99:.2f} ms | received p50 {theirs['received_p50_ms']:.2f} p99 "
+                  f"{theirs['received_p99_ms']:.2f} ms | estimate p50 {theirs['estimate_p50_ms']:.2f} p99 "
+                  f"{theirs['estimate_p99_ms']:.2f} ms | CPU {theirs['cpu_per_frame_ms']:.2f} ms/frame | "
+                  f"ours/dora p50 {u50 / d50:.2f}x p99 {u99 / d99:.2f}x CPU {row['ours_over_dora_cpu']:.2f}x")
+            for name, cores in (("ours", run.cpu_cores()), ("dora", peer.cpu_cores())):
+                shares = ", ".join(f"{k} {v:.2f}" for k, v in sorted(cores.items(), key=lambda kv: -kv[1]))
+                print(f"      {name} cores: {shares}")
+        row["ours_over_bare_p50"], row["ours_over_bare_p99"] = u50 / b50, u99 / b99
+        figures.append(row)
         if fps == 30.0:
             verdict = "under" if u99 < TARGET_P99_MS else "NOT under"
             targets.append(f"  target: {config} 30 fps, wrench {wrench_hz:4.0f} Hz: published p99 {u99:.2f} ms, "
                            f"{verdict} {TARGET_P99_MS:g} ms")
     print("\n".join(targets))
+    path = results.record("pipeline_latency", {"duration_s": DURATION_S, "warmup_frames": WARMUP_FRAMES,
+                                               "topology": "router process; ours and dora in the same run",
+                                               "dora": "dora-rs 1.1.0" if with_dora else None, "rows": figures})
+    print(f"  written to {path}")
 
 
 if __name__ == "__main__":
