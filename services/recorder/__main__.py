@@ -30,7 +30,13 @@ from services.recorder.mcapio import (
     RecordingError,
     RecordingExistsError,
 )
-from services.recorder.recorder import SERVICE, Recorder, RecorderConfig
+from services.recorder.recorder import (
+    MEMORY_LOG_S,
+    SERVICE,
+    MemoryTrace,
+    Recorder,
+    RecorderConfig,
+)
 
 log = logging.getLogger("services.recorder")
 
@@ -38,6 +44,7 @@ log = logging.getLogger("services.recorder")
 # stall of the recorder's thread never drops messages (the runtime's default,
 # 1024, is half a second at that rate).
 QUEUE_SIZE = 16384
+MEMORY_TRACE_S = 60.0  # with PYTHONTRACEMALLOC set: log the growth this often
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -182,6 +189,9 @@ def run(recorder: Recorder, rig: str, zconf: Any, *, duration_s: float | None = 
             rt.open()
             recorder.attach(rt)
             rt.trim_memory_when_idle()  # the drained backlog back to the system, as run_service does
+            rt.every(MEMORY_LOG_S, recorder.log_memory)
+            if MemoryTrace.enabled():  # PYTHONTRACEMALLOC=N: log where the memory grows
+                rt.every(MEMORY_TRACE_S, MemoryTrace().check)
             if duration_s is not None:
                 rt.call_later(duration_s, lambda: rt.request_stop(0))
             code = rt.run()

@@ -35,6 +35,7 @@ from typing import IO, Any, NamedTuple
 
 import msgpack
 import zstandard
+from mcap.data_stream import RecordBuilder
 from mcap.exceptions import EndOfFile, McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Footer, Message, Metadata, Schema
@@ -204,6 +205,36 @@ def read_header(payload: bytes) -> tuple[int, int]:
 # --- writing ------------------------------------------------------------------------------
 
 
+class PackedRecord:
+    """One summary record (a ChunkIndex) held as its serialised bytes.
+
+    The MCAP writer keeps a ChunkIndex object per chunk for the summary it writes
+    at the end: about 1.2 KB of Python objects each (a dataclass, a dict of the
+    message index offset of every channel, their ints), 8 MB an hour at the
+    recorder's two chunks a second. Its record is 77 + 10 bytes a channel; this
+    holds exactly that and writes it back unchanged (``write``, as the writer's
+    ``finish`` calls it).
+    """
+
+    __slots__ = ("data",)
+
+    def __init__(self, record: Any) -> None:
+        builder = RecordBuilder()
+        record.write(builder)
+        self.data = builder.end()
+
+    def write(self, stream: RecordBuilder) -> None:
+        stream.write(self.data)
+
+
+def _held_chunk_indexes(writer: Writer) -> list[Any] | None:
+    """The writer's list of chunk indexes for the summary (mcap-python keeps it in
+    a private attribute), or None when this version of the library has no such list
+    (then nothing is packed: the file is the same, only the memory differs)."""
+    held = getattr(writer, "_Writer__chunk_indices", None)
+    return held if isinstance(held, list) else None
+
+
 class RecordingWriter:
     """Writes a slipgrip recording: one channel per full key, zstd chunks.
 
@@ -246,6 +277,9 @@ class RecordingWriter:
             enable_crcs=True,
             enable_data_crcs=True,
         )
+        self._chunk_indexes = _held_chunk_indexes(self._writer)
+        self._packed = 0  # chunk indexes packed so far (PackedRecord)
+        self._packed_bytes = 0
         self._schema_for = schema_for
         self._message_encoding = message_encoding
         self._schemas: dict[str, int] = {}
@@ -302,6 +336,24 @@ class RecordingWriter:
             )
         )
         self.message_count += 1
+        self._pack_chunk_indexes()
+
+    def _pack_chunk_indexes(self) -> None:
+        """The chunk indexes written since the last call, as PackedRecord: the summary
+        the writer holds grows by about 250 bytes a chunk instead of 1.2 KB."""
+        held = self._chunk_indexes
+        if held is None:
+            return
+        while self._packed < len(held):
+            packed = held[self._packed] = PackedRecord(held[self._packed])
+            self._packed_bytes += len(packed.data)
+            self._packed += 1
+
+    @property
+    def summary_bytes_held(self) -> int:
+        """Bytes of chunk index the writer holds for the summary (grows by one record
+        a chunk: the summary's size, less its fixed part); 0 when not known."""
+        return self._packed_bytes
 
     def write_message(self, key: str, msg: Any, log_time_ns: int | None = None) -> bytes:
         """Encode a ``common.messages`` message and append it on ``key`` (a full key):
@@ -330,6 +382,7 @@ class RecordingWriter:
             self._stream.flush()
 
         self._guard(_flush)
+        self._pack_chunk_indexes()
 
     def sync(self) -> bool:
         """``flush()``, then fsync the file: what was written survives a crash of the

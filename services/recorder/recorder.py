@@ -15,11 +15,14 @@ with the error; it is never swallowed.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import json
 import logging
 import os
 import queue
 import stat
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -39,6 +42,7 @@ log = logging.getLogger(__name__)
 
 SERVICE = "recorder"
 STATS_KEY = "recorder/stats"  # queryable: JSON of status_fields(), relative to the rig
+MEMORY_LOG_S = 60.0  # the "memory:" log line (memory_fields()) this often
 
 
 @dataclass
@@ -77,6 +81,81 @@ class RecorderConfig:
 IF_EXISTS_MODES = ("rename", "refuse", "overwrite")
 OVERFLOW_MODES = ("drop", "wait")
 MAX_RENAMES = 10_000
+
+
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in (
+        "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks",
+        "fordblks", "keepcost")]  # fmt: skip
+
+
+def _mallinfo2() -> Callable[[], _MallInfo2] | None:
+    try:
+        fn = ctypes.CDLL(ctypes.util.find_library("c")).mallinfo2
+    except (OSError, AttributeError, TypeError):
+        return None  # not glibc, or glibc before 2.33
+    fn.argtypes = []
+    fn.restype = _MallInfo2
+    return fn  # type: ignore[no-any-return]
+
+
+_MALLINFO2 = _mallinfo2()
+
+
+def memory_fields() -> dict[str, float | int | None]:
+    """Where this process's memory is, cheaply: ``rss_mb`` (VmRSS), ``python_blocks``
+    (objects' memory blocks pymalloc holds), and from glibc's ``mallinfo2`` (every
+    arena) ``malloc_in_use_mb`` (allocated and not freed: live data),
+    ``malloc_free_mb`` (freed but kept in the arenas: fragmentation, until a trim)
+    and ``malloc_mmap_mb`` (large blocks mapped on their own); None where unknown."""
+    rss = None
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                rss = round(int(line.split()[1]) / 1024, 2)
+    except OSError:
+        pass
+    out: dict[str, float | int | None] = {"rss_mb": rss, "python_blocks": sys.getallocatedblocks()}
+    info = _MALLINFO2() if _MALLINFO2 is not None else None
+    mb = 1024 * 1024
+    out["malloc_in_use_mb"] = round(info.uordblks / mb, 2) if info else None
+    out["malloc_free_mb"] = round(info.fordblks / mb, 2) if info else None
+    out["malloc_mmap_mb"] = round(info.hblkhd / mb, 2) if info else None
+    return out
+
+
+class MemoryTrace:
+    """Where the memory of this process grows (a diagnostic): with tracemalloc
+    tracing (``PYTHONTRACEMALLOC=N`` in the environment, N frames a traceback),
+    ``check()`` once every interval logs the ``top`` sites whose allocated size grew
+    most since the first check, with the traced total."""
+
+    def __init__(self, top: int = 8) -> None:
+        self.top = top
+        self._first: Any = None
+
+    @staticmethod
+    def enabled() -> bool:
+        import tracemalloc
+
+        return tracemalloc.is_tracing()
+
+    def check(self) -> None:
+        import tracemalloc
+
+        snap = tracemalloc.take_snapshot().filter_traces(
+            [tracemalloc.Filter(False, tracemalloc.__file__)]
+        )
+        if self._first is None:
+            self._first = snap
+            log.info("tracemalloc: first snapshot, %.1f MB traced", tracemalloc.get_traced_memory()[0] / 1e6)
+            return
+        stats = snap.compare_to(self._first, "traceback")
+        lines = [f"tracemalloc: {tracemalloc.get_traced_memory()[0] / 1e6:.1f} MB traced; growth since the first snapshot:"]
+        for diff in stats[: self.top]:
+            frames = " <- ".join(f"{f.filename.rsplit('/', 2)[-1]}:{f.lineno}" for f in reversed(diff.traceback))
+            lines.append(f"  {diff.size_diff / 1024:+9.1f} KiB {diff.count_diff:+7d} blocks  {frames}")
+        log.info("\n".join(lines))
 
 
 def numbered_path(path: str, n: int) -> str:
@@ -268,6 +347,11 @@ class WriterThread:
     def queued_bytes(self) -> int:
         return self._queued_bytes
 
+    @property
+    def summary_bytes_held(self) -> int:
+        """The chunk index held for the file's summary (RecordingWriter's)."""
+        return self._writer.summary_bytes_held
+
     def _fail(self, err: Exception) -> None:
         with self._space:
             self.error = str(err)
@@ -405,6 +489,14 @@ class Recorder:
         rt.every(1.0, self._report)
         log.info("recording %s to %s", self.config.key_expr, self.path)
 
+    def log_memory(self) -> None:
+        """One "memory:" log line: memory_fields(), the summary held, messages written
+        (the service logs it every MEMORY_LOG_S)."""
+        fields = memory_fields()
+        log.info("memory: %s, summary_held_kib %.0f, written %s",
+                 ", ".join(f"{k} {v}" for k, v in fields.items()),
+                 self._writer.summary_bytes_held / 1024, self._writer.written)  # fmt: skip
+
     def on_sample(self, full_key: str, payload: bytes, recv_ns: int) -> None:
         """One sample: header fields, gap count, queue. Never raises for any payload;
         never waits with ``overflow="drop"``."""
@@ -480,6 +572,8 @@ class Recorder:
             "synced": w.synced,
             "fsyncs": w.fsyncs,
             "queued_bytes": w.queued_bytes,
+            "summary_bytes_held": w.summary_bytes_held,
+            "memory": memory_fields(),
             "path": self.path,
         }
 
