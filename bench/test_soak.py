@@ -29,6 +29,7 @@ Run: ``SLIPGRIP_SOAK_S=120 .venv/bin/python -m pytest -q -s -m bench bench/test_
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import subprocess
@@ -46,7 +47,7 @@ from common import keys
 from common.messages import SimTruth, SlipEstimate, decode
 from services.recorder.mcapio import iter_messages, read_metadata
 from services.sim.realtime import run_realtime
-from services.sim.scenario_config import load_scenario, sine_profile
+from services.sim.scenario_config import LoadProfile, load_scenario
 from tests.conftest import children, rss_mb
 
 pytestmark = pytest.mark.bench
@@ -65,6 +66,28 @@ TRIP_KINDS = {  # kind -> the log line that says it
     "gross_slip": re.compile(r"gross slip"),
 }
 TARGETS = {"rss_growth_pct": 10.0, "estimates_dropped_pct": 0.1, "gaps": 0, "trips": 0}
+
+
+POINTS_PER_PERIOD = 20
+
+
+def _sine(
+    mean_n: float, amplitude_n: float, period_s: float, start_s: float, end_s: float
+) -> LoadProfile:
+    """scenario_config.sine_profile's load (a 0.5 s rise to the mean, then the sine) at
+    20 points a period instead of 40: the profile goes to the sim as one command-line
+    argument, and 30 minutes at 40 a period (175 kB) pass Linux's 128 kB bound of one
+    argument (E2BIG). A chord of 1/20 period is within 1.2 % of the amplitude."""
+    rise_s = 0.5
+    points = [(0.0, 0.0), (start_s, 0.0), (start_s + rise_s, mean_n)]
+    t0 = start_s + rise_s
+    n = int((end_s - t0) / period_s * POINTS_PER_PERIOD)
+    for i in range(1, n + 1):
+        t = t0 + i * period_s / POINTS_PER_PERIOD
+        points.append(
+            (t, round(mean_n + amplitude_n * math.sin(2 * math.pi * (t - t0) / period_s), 4))
+        )
+    return LoadProfile(tuple(points))
 
 
 def _log_time_ns(line: str) -> int:
@@ -146,7 +169,7 @@ def test_soak() -> None:
     scn = load_scenario("sine")
     start_s = 2.0
     scn = replace(scn, duration_s=start_s + SOAK_S,
-                  load=sine_profile(2.0, 1.0, 7.0, start_s, start_s + SOAK_S))  # fmt: skip
+                  load=_sine(2.0, 1.0, 7.0, start_s, start_s + SOAK_S))  # fmt: skip
     samples: list[tuple[int, dict[str, float], float]] = []
     stop = threading.Event()
     with tempfile.TemporaryDirectory(prefix="slipgrip-soak-") as tmp:
