@@ -747,7 +747,11 @@ def run_service(service: Service, args: argparse.Namespace, name: str | None = N
     service_name = _service_name(service, name)
     enable_stack_dumps()
     try:
-        rt = ZenohRuntime(service_name, getattr(args, "rig", keys.DEFAULT_RIG), zenoh_config_from_args(args))
+        rt = ZenohRuntime(
+            service_name,
+            getattr(args, "rig", keys.DEFAULT_RIG),
+            zenoh_config_from_args(args, default_user=service_name),  # its identity under --credentials
+        )
     except (ConfigError, ValueError) as err:
         log.error("%s: %s", service_name, err)
         return 2

@@ -7,6 +7,13 @@ on, so peers that reach one another (``--connect``) learn about the rest. Two
 programs started with no flags at all do not find each other: give one ``--listen``
 and the others ``--connect``, or run a router (``python -m common.transport``, on
 tcp/127.0.0.1:7447) and ``--connect tcp/127.0.0.1:7447`` everything to it.
+
+With ``--credentials FILE`` (what ``slipgrip up`` and the real-time runner give every
+process) a program authenticates as ``--zenoh-user`` (default: a service's own name,
+``operator`` for the command-line tools, ``router`` for the router), refuses links
+from unknown users and, when it listens, enforces the rig's access-control lists
+(``common.access``); a peer that was given no ``--listen`` is then a client of the
+router it connects to. docs/security.md explains it.
 """
 
 from __future__ import annotations
@@ -16,9 +23,11 @@ import json
 import logging
 import socket
 from collections.abc import Iterable
+from pathlib import Path
 
 import zenoh
 
+from common import access
 from common.children import StopRequest
 from common.errors import ConfigError
 from common.keys import DEFAULT_RIG, prefix
@@ -54,6 +63,18 @@ def add_common_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     group.add_argument("--zenoh-config", metavar="FILE", help="zenoh json5 config file; the flags above override it")
     group.add_argument("--config", metavar="RIG_TOML", help="rig settings file (rig.toml)")
     group.add_argument(
+        "--credentials",
+        metavar="FILE",
+        help="zenoh user:password file (mode 0600; `slipgrip up` makes one in the state directory): "
+        "authenticate, refuse unknown users, enforce the access-control lists (docs/security.md)",
+    )
+    group.add_argument(
+        "--zenoh-user",
+        metavar="NAME",
+        help="the identity to authenticate as with --credentials (default: the service's name, "
+        "'operator' for command-line tools, 'router' for the router)",
+    )
+    group.add_argument(
         "--log-level",
         default="INFO",
         choices=("DEBUG", "INFO", "WARNING", "ERROR"),
@@ -85,6 +106,8 @@ def zenoh_config(
     connect: Iterable[str] = (),
     listen: Iterable[str] | None = None,
     config_file: str | None = None,
+    credentials: str | Path | None = None,
+    user: str = access.OPERATOR,
 ) -> zenoh.Config:
     """A zenoh.Config from explicit settings (what ``zenoh_config_from_args`` calls).
 
@@ -92,12 +115,19 @@ def zenoh_config(
     ``listen`` (default ``tcp/127.0.0.1:0``; none for a client) and connect to
     ``connect``. With ``config_file`` the file is the base and only the settings
     given here override it (``mode`` always; ``connect``/``listen`` when non-empty).
-    Raises ConfigError on a bad mode, endpoint or file.
+    With ``credentials`` (a file of ``common.access``) the session authenticates as
+    ``user``: see ``apply_access``, which overrides the file's user/password and
+    access-control sections. Raises ConfigError on a bad mode, endpoint or file, or
+    an unknown user.
     """
     if mode not in MODES:
         raise ConfigError(f"--mode {mode!r}: must be one of {', '.join(MODES)}")
     connect = _check_endpoints("--connect", connect)
     listen_list = None if listen is None else _check_endpoints("--listen", listen)
+    creds = access.load_credentials(credentials) if credentials is not None else None
+    if creds is not None and mode == "peer" and not listen_list and config_file is None and connect:
+        # without gossip's links a peer is not routed to by the router: a client is
+        mode = "client"
     if config_file is not None:
         try:
             conf = zenoh.Config.from_file(config_file)
@@ -117,11 +147,38 @@ def zenoh_config(
     if listen_list or (config_file is None and mode == "client"):
         # zenoh's default is a per-mode table listening on every interface; replace it.
         conf.insert_json5("listen/endpoints", json.dumps(listen_list or []))
+    if creds is not None:
+        apply_access(conf, creds, user, mode)
     return conf
 
 
-def zenoh_config_from_args(args: argparse.Namespace) -> zenoh.Config:
-    """The zenoh.Config of the flags of ``add_common_args``. Raises ConfigError."""
+def apply_access(conf: zenoh.Config, creds: access.Credentials, user: str, mode: str) -> None:
+    """Make ``conf`` authenticate as ``user`` with ``creds`` and check who talks to it.
+
+    Sets ``transport/auth/usrpwd`` (``user``, its password, the file as the dictionary
+    every link opened to this node must match) and turns gossip autoconnect off (a
+    link this node opened itself carries no user name to check). A router or peer
+    also gets the access-control lists of ``common.access.acl_config``; the router
+    its pinned zenoh id, a peer a rule that trusts the link to that id. A client has
+    no ACL: it accepts no links. Raises ConfigError if ``user`` is not in ``creds``.
+    """
+    password = creds.password(user)
+    conf.insert_json5(
+        "transport/auth/usrpwd",
+        json.dumps({"user": user, "password": password, "dictionary_file": str(creds.path)}),
+    )
+    conf.insert_json5("scouting/gossip/autoconnect", json.dumps({"router": [], "peer": []}))
+    if mode == "router":
+        conf.insert_json5("id", json.dumps(creds.router_zid))
+        conf.insert_json5("access_control", json.dumps(access.acl_config(creds.users)))
+    elif mode == "peer":
+        conf.insert_json5("access_control", json.dumps(access.acl_config(creds.users, creds.router_zid)))
+
+
+def zenoh_config_from_args(args: argparse.Namespace, default_user: str = access.OPERATOR) -> zenoh.Config:
+    """The zenoh.Config of the flags of ``add_common_args``; ``default_user`` is the
+    identity when ``--credentials`` is given without ``--zenoh-user``. Raises
+    ConfigError."""
     try:
         prefix(getattr(args, "rig", DEFAULT_RIG))  # validate the rig name once, at start-up
     except ValueError as err:
@@ -131,6 +188,8 @@ def zenoh_config_from_args(args: argparse.Namespace) -> zenoh.Config:
         connect=getattr(args, "connect", None) or [],
         listen=getattr(args, "listen", None) or None,
         config_file=getattr(args, "zenoh_config", None),
+        credentials=getattr(args, "credentials", None),
+        user=getattr(args, "zenoh_user", None) or default_user,
     )
 
 
@@ -148,7 +207,7 @@ def run_router(argv: list[str] | None = None) -> int:
     if not args.listen and args.zenoh_config is None:
         args.listen = [DEFAULT_ROUTER_LISTEN]
     try:
-        conf = zenoh_config_from_args(args)
+        conf = zenoh_config_from_args(args, default_user=access.ROUTER)
     except ConfigError as err:
         log.error("%s", err)
         return 2

@@ -24,6 +24,13 @@
 # before the tare and the start-up grip. `slipgrip up` starts it as `slipgrip
 # scenario` does: once the start-up grip has settled and the estimator has a new
 # template, it queries sim/start (under docker-compose, query sim/start yourself).
+# Access control (docs/security.md): every process authenticates to zenoh with
+# the rig's credentials file, mounted read-only at /run/slipgrip from the state
+# directory (~/.local/state/slipgrip/<rig>/zenoh-credentials, mode 0600: make it
+# once with `python -m common.access --rig rig0` or `slipgrip up`), as the identity
+# of its --zenoh-user; the router and listening services refuse anyone else and
+# enforce the access-control lists. `slipgrip up` gives its own --credentials (the
+# same file) and --zenoh-user in place of the ones below.
 # This file ships inside the slipgrip package (services/compose.yaml, read by
 # `slipgrip up` with PyYAML); the repository's top-level compose.yaml is a
 # symlink to it, so that `build: .` and `./recordings` are the repository's.
@@ -34,8 +41,10 @@ services:
     image: slipgrip:dev
     build: .
     network_mode: host
+    volumes:
+      - ${HOME}/.local/state/slipgrip/${SLIPGRIP_RIG:-rig0}:/run/slipgrip:ro
     restart: on-failure
-    command: python -m common.transport --listen tcp/127.0.0.1:7447
+    command: python -m common.transport --listen tcp/127.0.0.1:7447 --credentials /run/slipgrip/zenoh-credentials
     labels:
       slipgrip.role: router
 
@@ -81,10 +90,13 @@ services:
     image: slipgrip:dev
     build: .
     network_mode: host
+    volumes:
+      - ${HOME}/.local/state/slipgrip/${SLIPGRIP_RIG:-rig0}:/run/slipgrip:ro
     restart: on-failure
     profiles: [sim]
     command: >-
       python -m services.sim --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
+      --credentials /run/slipgrip/zenoh-credentials --zenoh-user sim
       --scenario ${SLIPGRIP_SCENARIO:-demo} --devices can --start-on-query
       --force-can-interface remote --force-can-channel ws://127.0.0.1:54701/
       --motor-can-interface remote --motor-can-channel ws://127.0.0.1:54702/
@@ -97,10 +109,13 @@ services:
     image: slipgrip:dev
     build: .
     network_mode: host
+    volumes:
+      - ${HOME}/.local/state/slipgrip/${SLIPGRIP_RIG:-rig0}:/run/slipgrip:ro
     restart: on-failure
     profiles: [sim]
     command: >-
       python -m services.camera --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
+      --credentials /run/slipgrip/zenoh-credentials --zenoh-user camera
       --source sim
     labels:
       slipgrip.role: service
@@ -111,10 +126,13 @@ services:
     image: slipgrip:dev
     build: .
     network_mode: host
+    volumes:
+      - ${HOME}/.local/state/slipgrip/${SLIPGRIP_RIG:-rig0}:/run/slipgrip:ro
     restart: on-failure
     profiles: [real]
     command: >-
       python -m services.camera --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
+      --credentials /run/slipgrip/zenoh-credentials --zenoh-user camera
       --source opencv --device ${SLIPGRIP_CAMERA:-0}
     devices:
       - /dev/video0:/dev/video0
@@ -127,10 +145,13 @@ services:
     image: slipgrip:dev
     build: .
     network_mode: host
+    volumes:
+      - ${HOME}/.local/state/slipgrip/${SLIPGRIP_RIG:-rig0}:/run/slipgrip:ro
     profiles: [sim]
     restart: on-failure
     command: >-
       python -m services.force --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
+      --credentials /run/slipgrip/zenoh-credentials --zenoh-user force
       --can-interface remote --can-channel ws://127.0.0.1:54701/
     labels:
       slipgrip.role: service
@@ -141,10 +162,13 @@ services:
     image: slipgrip:dev
     build: .
     network_mode: host
+    volumes:
+      - ${HOME}/.local/state/slipgrip/${SLIPGRIP_RIG:-rig0}:/run/slipgrip:ro
     profiles: [real]
     restart: on-failure
     command: >-
       python -m services.force --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
+      --credentials /run/slipgrip/zenoh-credentials --zenoh-user force
       --can-interface socketcan --can-channel can0 --drive-node-id 1
     labels:
       slipgrip.role: service
@@ -155,10 +179,13 @@ services:
     image: slipgrip:dev
     build: .
     network_mode: host
+    volumes:
+      - ${HOME}/.local/state/slipgrip/${SLIPGRIP_RIG:-rig0}:/run/slipgrip:ro
     profiles: [sim]
     restart: on-failure
     command: >-
       python -m services.motor --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
+      --credentials /run/slipgrip/zenoh-credentials --zenoh-user motor
       --can-interface remote --can-channel ws://127.0.0.1:54702/
     labels:
       slipgrip.role: service
@@ -169,10 +196,13 @@ services:
     image: slipgrip:dev
     build: .
     network_mode: host
+    volumes:
+      - ${HOME}/.local/state/slipgrip/${SLIPGRIP_RIG:-rig0}:/run/slipgrip:ro
     profiles: [real]
     restart: on-failure
     command: >-
       python -m services.motor --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
+      --credentials /run/slipgrip/zenoh-credentials --zenoh-user motor
       --can-interface socketcan --can-channel can0
     labels:
       slipgrip.role: service
@@ -183,8 +213,11 @@ services:
     image: slipgrip:dev
     build: .
     network_mode: host
+    volumes:
+      - ${HOME}/.local/state/slipgrip/${SLIPGRIP_RIG:-rig0}:/run/slipgrip:ro
     restart: on-failure
     command: python -m services.estimator --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
+      --credentials /run/slipgrip/zenoh-credentials --zenoh-user estimator
     labels:
       slipgrip.role: service
       slipgrip.name: estimator
@@ -194,11 +227,14 @@ services:
     image: slipgrip:dev
     build: .
     network_mode: host
+    volumes:
+      - ${HOME}/.local/state/slipgrip/${SLIPGRIP_RIG:-rig0}:/run/slipgrip:ro
     restart: on-failure
     # the demo's law and start-up grip (services/sim/scenarios/demo.toml [controller]): the
     # controller's own defaults (paper law, 1 N) let the object slip at the first load step
     command: >-
       python -m services.controller --rig ${SLIPGRIP_RIG:-rig0} --connect tcp/127.0.0.1:7447
+      --credentials /run/slipgrip/zenoh-credentials --zenoh-user controller
       --law feedforward --gain 0.5 --phi-target 0.2 --initial-grip-force-n 5.0
       --load-lead-ms 30
     labels:

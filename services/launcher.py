@@ -48,9 +48,10 @@ import yaml
 import zenoh
 
 from common import keys
+from common.access import default_credentials_path, ensure_credentials
 from common.canbus import LoopbackCanServer
 from common.children import StopRequest, die_with_parent
-from common.errors import SlipgripError
+from common.errors import ConfigError, SlipgripError
 from common.messages import SimTruth, SlipEstimate, decode
 from common.runtime import STACK_DUMP_SIGNAL, enable_stack_dumps, query
 from common.transport import free_loopback_port, zenoh_config
@@ -141,14 +142,21 @@ class ProcessGroup:
 
     ``rig``: the rig name given to every service (``--rig``). ``log_dir``: where
     ``<name>.log`` files go (created if missing); ``None``: a temporary directory,
-    removed when the group is closed. Use it as a context manager; leaving the
-    ``with`` (normally or by an exception) calls ``stop_all()``. Not thread-safe: use
-    one group from one thread.
+    removed when the group is closed. ``credentials``: a file of ``common.access``;
+    with it the router and every zenoh process authenticate (``--credentials``; a
+    service as its name, see ``start``) and enforce the access-control lists, and
+    the group's own session is the ``operator``; without it (the default) nothing
+    is authenticated. Use it as a context manager; leaving the ``with`` (normally
+    or by an exception) calls ``stop_all()``. Not thread-safe: use one group from
+    one thread.
     """
 
-    def __init__(self, rig: str = keys.DEFAULT_RIG, log_dir: Path | None = None) -> None:
+    def __init__(
+        self, rig: str = keys.DEFAULT_RIG, log_dir: Path | None = None, credentials: Path | None = None
+    ) -> None:
         keys.prefix(rig)  # raises ValueError on a bad rig name
         self.rig = rig
+        self.credentials = credentials
         self._own_log_dir = log_dir is None
         self.log_dir = Path(tempfile.mkdtemp(prefix="slipgrip-")) if log_dir is None else Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -237,7 +245,7 @@ class ProcessGroup:
         for _ in range(ROUTER_ATTEMPTS):
             port = free_loopback_port()
             endpoint = f"tcp/127.0.0.1:{port}"
-            proc = self._spawn(ROUTER, "common.transport", ["--listen", endpoint])
+            proc = self._spawn(ROUTER, "common.transport", ["--listen", endpoint, *self._credential_args()])
             deadline = time.monotonic() + ROUTER_START_TIMEOUT_S
             while (
                 proc.poll() is None
@@ -262,22 +270,30 @@ class ProcessGroup:
         *,
         zenoh: bool = True,
         env: dict[str, str] | None = None,
+        identity: str | None = None,
     ) -> subprocess.Popen[bytes]:
         """Run ``sys.executable -m MODULE *ARGS --rig RIG --connect ROUTER`` with its
         stdout and stderr in ``log_dir/NAME.log``; returns the Popen at once.
 
         ``zenoh=False`` leaves out ``--rig``/``--connect`` (for programs without
         zenoh, such as the CAN device simulators). The router is started first if it
-        is not running yet. ``env`` adds environment variables. Raises ValueError on
-        a name already used; whether the program comes up is ``wait_alive``'s job."""
+        is not running yet. ``env`` adds environment variables. With the group's
+        ``credentials`` the program also gets ``--credentials FILE --zenoh-user
+        IDENTITY`` (default: ``name``). Raises ValueError on a name already used;
+        whether the program comes up is ``wait_alive``'s job."""
         self._check_new(name)
         argv = list(args)
         if zenoh:
             router = self._router or self.start_router()
             argv += ["--rig", self.rig, "--connect", router]
+            if self.credentials is not None:
+                argv += [*self._credential_args(), "--zenoh-user", identity or name]
         proc = self._spawn(name, module, argv, env)
         log.info("started %s: %s (pid %s)", name, " ".join([module, *argv]), proc.pid)
         return proc
+
+    def _credential_args(self) -> list[str]:
+        return [] if self.credentials is None else ["--credentials", str(self.credentials)]
 
     def _spawn(
         self, name: str, module: str, argv: list[str], env: dict[str, str] | None = None
@@ -355,7 +371,7 @@ class ProcessGroup:
             if self._closed:
                 raise RuntimeError("this ProcessGroup is closed")
             router = self._router or self.start_router()
-            session = zenoh.open(zenoh_config(mode="peer", connect=[router]))
+            session = zenoh.open(zenoh_config(mode="peer", connect=[router], credentials=self.credentials))
             try:
                 self._liveliness_sub = session.liveliness().declare_subscriber(
                     f"{keys.prefix(self.rig)}/{keys.ALIVE}/*",
@@ -702,7 +718,7 @@ def compose_services(compose: dict[str, object], source: str = "compose.yaml") -
                 name=str(labels.get("slipgrip.name", key)),
                 role=role,
                 module=argv[2],
-                args=tuple(_strip_flags(argv[3:], ("--rig", "--connect"))),
+                args=tuple(_strip_flags(argv[3:], ("--rig", "--connect", "--credentials", "--zenoh-user"))),
                 profiles=profiles,
                 depends_on=_str_list(spec.get("depends_on"), where),
                 can_channel=str(channel) if channel else None,
@@ -801,6 +817,11 @@ def _build_parser() -> argparse.ArgumentParser:
                         help="how long a service may take to come alive (default %(default)s s)")
     parser.add_argument("--stop-timeout-s", type=float, default=5.0,
                         help="grace after SIGINT, then after SIGTERM (default %(default)s s)")
+    parser.add_argument("--credentials", type=Path, default=None,
+                        help="zenoh user:password file, made on first use (default "
+                        "$XDG_STATE_HOME/slipgrip/<rig>/zenoh-credentials, mode 0600)")
+    parser.add_argument("--no-access-control", action="store_true",
+                        help="no authentication and no access-control lists (docs/security.md)")
     parser.add_argument("--list", action="store_true", help="print what would run, start nothing")
     return parser
 
@@ -967,6 +988,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{s.key:<12} {s.role:<8} {s.name:<10} {restart}python -m {s.module} {' '.join(s.args)}")
         return 0
 
+    credentials: Path | None = None
+    if not args.no_access_control:
+        try:
+            credentials = ensure_credentials(args.credentials or default_credentials_path(args.rig)).path
+        except ConfigError as err:
+            print(f"slipgrip up: {err}", file=sys.stderr)
+            return 2
+
     stop = StopRequest()  # set by the signal handler: no lock (see StopRequest)
     starting = True
 
@@ -981,7 +1010,9 @@ def main(argv: list[str] | None = None) -> int:
     failed = False
     codes: dict[str, int | None] = {}
     print(f"slipgrip up: profile {args.profile}, rig {args.rig}, logs in {log_dir}", flush=True)
-    group = ProcessGroup(rig=args.rig, log_dir=log_dir)
+    print(f"slipgrip up: access control {'off' if credentials is None else f'on, credentials {credentials}'}",
+          flush=True)
+    group = ProcessGroup(rig=args.rig, log_dir=log_dir, credentials=credentials)
     try:
         channels: dict[str, str] = {}
 

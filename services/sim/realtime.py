@@ -34,6 +34,7 @@ from pathlib import Path
 import zenoh
 
 from common import keys
+from common.access import default_credentials_path, ensure_credentials
 from common.canbus import LoopbackCanBus
 from common.errors import SlipgripError
 from common.messages import Estop, MotorState, SimTruth, SlipEstimate, decode, encode
@@ -163,7 +164,9 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
     log_dir = out_mcap.with_name(out_mcap.stem + "-logs")
     watch = _Watch()
     stop = threading.Event()
-    with ProcessGroup(log_dir=log_dir) as group:
+    # access control on, as under slipgrip up: the rig's credentials (made on first use)
+    credentials = ensure_credentials(default_credentials_path(keys.DEFAULT_RIG)).path
+    with ProcessGroup(log_dir=log_dir, credentials=credentials) as group:
         group.start_router()
         force_bus, motor_bus = LoopbackCanBus().start(), LoopbackCanBus().start()
         group.start("sim", "services.sim", [
