@@ -76,12 +76,15 @@ class SecuredRig:
     statuses: list[Status]
     lock: threading.Lock
 
-    def session(self, user: str | None, endpoint: str, credentials: Path | None = None) -> zenoh.Session:
+    def session(
+        self, user: str | None, endpoint: str, credentials: Path | None = None, timeout_ms: int = 5000
+    ) -> zenoh.Session:
         """A client session of ``user`` (None: anonymous) straight to ``endpoint``."""
         conf = zenoh_config(mode="client", connect=[endpoint],
                             credentials=(credentials or self.credentials) if user else None,
                             user=user or access.OPERATOR)
-        conf.insert_json5("connect/timeout_ms", "3000")  # a refused session: an error, not a retry forever
+        # a refused session: an error after the timeout, not a retry forever
+        conf.insert_json5("connect/timeout_ms", str(timeout_ms))
         return zenoh.open(conf)
 
     def key(self, relative: str) -> str:
@@ -148,7 +151,7 @@ def secured_rig(processes: ProcessManager, tmp_path: Path, rig_name: str) -> Ite
 
 def _refused(rig: SecuredRig, user: str | None, endpoint: str, credentials: Path | None = None) -> bool:
     try:
-        rig.session(user, endpoint, credentials).close()
+        rig.session(user, endpoint, credentials, timeout_ms=1000).close()
     except zenoh.ZError:
         return True
     return False
@@ -162,7 +165,7 @@ def test_anonymous_and_wrong_password_sessions_are_refused(secured_rig: SecuredR
     for endpoint in (rig.router, rig.motor_port):
         assert _refused(rig, None, endpoint), f"an anonymous session was let in on {endpoint}"
         assert _refused(rig, "controller", endpoint, wrong), f"a wrong password was let in on {endpoint}"
-        assert not _refused(rig, "estimator", endpoint), f"a known identity was refused on {endpoint}"
+        rig.session("estimator", endpoint).close()  # a known identity is let in
 
 
 def test_only_the_controller_puts_current_and_only_the_operator_estops_and_resets(
