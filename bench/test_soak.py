@@ -50,8 +50,6 @@ from services.sim.realtime import run_realtime
 from services.sim.scenario_config import LoadProfile, load_scenario
 from tests.conftest import children, rss_mb
 
-pytestmark = pytest.mark.bench
-
 SOAK_S = float(os.environ.get("SLIPGRIP_SOAK_S", "1800"))
 RESULTS = Path(
     os.environ.get("SLIPGRIP_SOAK_JSON", str(Path(__file__).with_name("soak-results.json")))
@@ -65,6 +63,9 @@ TRIP_KINDS = {  # kind -> the log line that says it
     "drive_feedback_lost": re.compile(r"no feedback from the drive"),
     "gross_slip": re.compile(r"gross slip"),
 }
+# the run, plus start-up (about a minute on a loaded machine), the read-back and the
+# stop; pyproject's 300 s would end any run over about 4 minutes of load
+pytestmark = [pytest.mark.bench, pytest.mark.timeout(SOAK_S + 900)]
 TARGETS = {"rss_growth_pct": 10.0, "estimates_dropped_pct": 0.1, "gaps": 0, "trips": 0}
 
 
