@@ -7,7 +7,8 @@ pipeline tests' loaded frame (phi 0.35) after ten neutral ones:
 1. **Analysis per frame, in this process**: ``analyze_contact`` with the rig's
    defaults (what the estimator's ``_measure`` runs) plus the template's
    eccentricity, on one core (OpenCV held to one thread): median and p99 of
-   ANALYSIS_FRAMES frames.
+   ANALYSIS_FRAMES frames, wall clock, and the median of the thread's CPU time (less
+   moved by other work on the machine).
 2. **The estimator process**: ``python -m services.estimator`` with default flags but
    ``--pixels-per-m``, the pipeline tests' wrench publisher at 500 Hz, and a frame
    publisher (this file, ``frames``) through a zenoh router process. The frames come
@@ -120,23 +121,26 @@ def main(argv: list[str]) -> int:
 # ---------------------------------------------------------------------------- the benchmark
 
 
-def analysis_ms(scale: int, frames: int = ANALYSIS_FRAMES) -> tuple[float, float]:
-    """Median and p99 of analyze_contact + eccentricity at ``scale``, one core, ms."""
+def analysis_ms(scale: int, frames: int = ANALYSIS_FRAMES) -> tuple[float, float, float]:
+    """Median and p99 of analyze_contact + eccentricity at ``scale``, one core, ms, and
+    the median of the CPU time it took (the thread's clock: what a loaded machine's
+    preemptions do not add to)."""
     template = Template.from_frames([render(k, scale) for k in range(case.NEUTRAL_FRAMES)])
     images = [render(LOADED_K, scale, seed=s) for s in range(8)]
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
-    times = []
+    times, cpu = [], []
     try:
         for i in range(frames + 20):
-            t0 = time.perf_counter_ns()
+            t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
             template.eccentricity(analyze_contact(images[i % len(images)]))
             if i >= 20:
                 times.append(time.perf_counter_ns() - t0)
+                cpu.append(time.thread_time_ns() - c0)
     finally:
         cv2.setNumThreads(threads)
     arr = np.asarray(times, dtype=np.float64) / 1e6
-    return float(np.median(arr)), float(np.percentile(arr, 99))
+    return float(np.median(arr)), float(np.percentile(arr, 99)), float(np.median(cpu)) / 1e6
 
 
 def _router(manager: ProcessManager) -> tuple[str, object]:
@@ -242,10 +246,11 @@ def test_estimator_growth_with_pixels(tmp_path: Path) -> None:
     sizes = []
     try:
         for scale in SCALES:
-            med, p99 = analysis_ms(scale)
+            med, p99, cpu_med = analysis_ms(scale)
             run = estimator_steps(manager, tmp_path, scale)
             sizes.append({"width": 320 * scale, "height": 240 * scale, "pixels": 76_800 * scale * scale,
-                          "analysis_median_ms": med, "analysis_p99_ms": p99, **run})
+                          "analysis_median_ms": med, "analysis_p99_ms": p99, "analysis_cpu_median_ms": cpu_med,
+                          **run})
     finally:
         for p in manager.started:
             p.kill()
@@ -258,7 +263,7 @@ def test_estimator_growth_with_pixels(tmp_path: Path) -> None:
         assert isinstance(steps, list)
         cpu30 = steps[0].get("estimator_cpu_per_frame_ms", float("nan"))
         print(f"  {s['width']:4d}x{s['height']:<4d}: analysis median {s['analysis_median_ms']:.3f} ms p99 "
-              f"{s['analysis_p99_ms']:.3f} ms | estimator CPU {cpu30:.2f} ms/frame at {steps[0]['rate_hz']:g} fps, "
+              f"{s['analysis_p99_ms']:.3f} ms, CPU median {s['analysis_cpu_median_ms']:.3f} ms | estimator CPU {cpu30:.2f} ms/frame at {steps[0]['rate_hz']:g} fps, "
               f"{s['marginal_cpu_per_frame_ms']:.2f} ms a frame more (steps 1-2) | "
               f"highest kept {s['highest_kept_hz']} fps")
         for r in steps:
@@ -272,6 +277,8 @@ def test_estimator_growth_with_pixels(tmp_path: Path) -> None:
         assert isinstance(steps_a, list) and isinstance(steps_b, list)
         growth[label] = {
             "analysis_exponent": _exponent(a["analysis_median_ms"], b["analysis_median_ms"], a["pixels"], b["pixels"]),  # type: ignore[arg-type]
+            "analysis_cpu_exponent": _exponent(a["analysis_cpu_median_ms"], b["analysis_cpu_median_ms"],  # type: ignore[arg-type]
+                                               a["pixels"], b["pixels"]),  # type: ignore[arg-type]
             "cpu_exponent": _exponent(steps_a[0].get("estimator_cpu_per_frame_ms", float("nan")),
                                       steps_b[0].get("estimator_cpu_per_frame_ms", float("nan")),
                                       a["pixels"], b["pixels"]),  # type: ignore[arg-type]
@@ -279,7 +286,8 @@ def test_estimator_growth_with_pixels(tmp_path: Path) -> None:
                                                a["pixels"], b["pixels"]),  # type: ignore[arg-type]
         }
         g = growth[label]
-        print(f"  {label}: cost ~ pixels^k, analysis k = {g['analysis_exponent']:.2f}, "
+        print(f"  {label}: cost ~ pixels^k, analysis k = {g['analysis_exponent']:.2f} (CPU time "
+              f"k = {g['analysis_cpu_exponent']:.2f}), "
               f"estimator CPU at the first rate k = {g['cpu_exponent']:.2f}, per frame more "
               f"k = {g['marginal_cpu_exponent']:.2f}")
     path = results.record("growth", {"rates_hz": RATES_HZ, "step_s": STEP_S, "kept_latency_ms": KEPT_LATENCY_MS,

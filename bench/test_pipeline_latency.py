@@ -1,6 +1,7 @@
 """Latency of the pipeline: a frame's stamp to the CurrentCommand it caused.
 
-Processes on loopback zenoh (a router in this process): a frame publisher (this file,
+Processes on loopback zenoh, through a zenoh router process (``python -m
+common.transport``, as ``slipgrip up`` runs the rig): a frame publisher (this file,
 ``frames``: the rendered sequence's ten neutral frames, then one loaded image again and
 again, each stamped with the clock just before it is published), the wrench publisher
 of the pipeline tests at 500 Hz or 1 kHz (the constant load of that image), the
@@ -22,18 +23,29 @@ Two configurations of the estimator and the controller (CONFIGS):
   bare publishers run under SCHED_FIFO too, as tuned camera and force services would.
   With two CPUs or more the estimator runs on the last one (``--cpu-affinity``) and
   the controller and the publishers on the others. This process, which is not part
-  of a rig, is left to the scheduler: pinned beside the controller, or pinned to the
-  estimator's CPU for the bare run and unpinned after, it made the published p50
-  0.2 to 0.4 ms worse (1.42 and 1.27 ms against 1.03 and 1.06 ms).
-  Needs root; skipped (and said so) without it.
+  of a rig, is left to the scheduler (pinning it made the published p50 worse:
+  docs/benchmarks.md). Needs root; skipped (and said so) without it.
 
-In the same run, a bare zenoh publisher process (this file, ``bare``) puts 76,800-byte
-payloads (the frame's bytes, send time in the first 8) at the same rate to a bare
-subscriber here: the floor a frame costs to move at all; for ``tuned`` with this
-process holding the same CPU latency request. Prints p50 and p99 of each, and the
-ratio of the published latency to the bare one, at 30 and 200 fps, and at 30 fps
-whether the published p99 is under the 2 ms target (printed, not asserted: it
-moves with the machine's noise).
+In the same run:
+
+- bare zenoh: a publisher process (this file, ``bare``) puts 76,800-byte payloads (the
+  frame's bytes, send time in the first 8) at the same rate through the router to a
+  bare subscriber here: the floor a frame costs to move at all; for ``tuned`` with
+  this process holding the same CPU latency request.
+- the peer, for ``default``: the same chain as dora-rs 1.1 nodes (bench/dora: the
+  services' own classes with their default flags on a dora runtime, ``dora run``),
+  measured the same way (published: after the controller's send; received: by a sink
+  node). Skipped, and said so, without bench/dora/.venv (``make bench`` makes it).
+
+CPU per frame: the user + system CPU of every process of a chain (frame and wrench
+sources, router or dora's daemon, estimator, controller; not this process nor dora's
+sink, the measuring ends) over the steady state (the measured frames' stamps), per
+frame (bench/proc_cpu.py). Prints p50 and p99 of each, the ratios ours / bare and
+ours / dora, and each process's share of a core, at 30 and 200 fps, and at 30 fps
+whether the published p99 is under the 2 ms target (printed, not asserted: it moves
+with the machine's noise). Every figure goes to bench/results.json
+(``pipeline_latency``, bench/results.py). ``SLIPGRIP_BENCH_DURATION_S``,
+``SLIPGRIP_BENCH_FPS`` and ``SLIPGRIP_BENCH_WRENCH_HZ`` shorten a run (to check the code).
 
 Run: ``make bench`` or ``.venv/bin/python -m pytest -s -m bench bench/test_pipeline_latency.py``.
 """
@@ -311,7 +323,10 @@ def _pipeline(manager: ProcessManager, endpoint: str, fps: float, wrench_hz: flo
         frames = _publisher(manager, "frames", rig, endpoint, fps, count, config)
         sampler.add(frames.pid)
         assert frames.wait(DURATION_S[fps] + 30) == 0, frames.output()
-        wait_until(lambda: len(slips) >= count - 1, 10.0, what="an estimate per frame")
+        # an estimate per frame, or none for 3 s (frames dropped by a starved machine: the
+        # count of latencies below says how many were measured)
+        wait_until(lambda: len(slips) >= count - 1 or (slips and time.time_ns() - slips[-1][0] > 3e9), 30.0,
+                   what="an estimate per frame")
         last_stamp = decode(slips[-1][1], SlipEstimate).stamp_ns  # the controller answers each
         wait_until(lambda: any(decode(c, CurrentCommand).cause_stamp_ns == last_stamp for _, c in commands_raw[-20:]),
                    5.0, what="the command of the last estimate")

@@ -121,5 +121,5 @@ def test_growth_renders_the_three_sizes_and_times_the_analysis() -> None:
     from bench.test_growth import SCALES, analysis_ms, render
 
     assert [render(10, s).shape for s in SCALES] == [(240, 320), (480, 640), (960, 1280)]
-    median, p99 = analysis_ms(1, frames=5)
-    assert 0 < median <= p99
+    median, p99, cpu_median = analysis_ms(1, frames=5)
+    assert 0 < median <= p99 and cpu_median > 0

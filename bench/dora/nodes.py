@@ -9,7 +9,8 @@ this file has each node's inputs and outputs):
   ``bench/test_pipeline_latency.py``'s frame publisher does; then ``done``.
 - ``wrench``: the constant wrench of that loaded frame at ``--rate-hz``, sample k
   stamped start + k periods (the samples owed after a stall go out at once, as the
-  pipeline tests' wrench publisher does); stops 0.3 s after ``done``.
+  pipeline tests' wrench publisher does), sleeping between samples and looking
+  for ``done`` every POLL_EVERY samples; stops 0.3 s after ``done``.
 - ``estimator``, ``controller``: ``EstimatorService`` and ``ControllerService`` with
   the services' default flags, on ``DoraRuntime``; ``ready`` once attached. The
   controller notes each CurrentCommand it sends (``--probe-out``).
@@ -40,6 +41,8 @@ from tests.services.pipeline import case  # noqa: E402
 
 RIG = "dora"
 WRENCH_GRACE_S = 0.3  # the wrench runs on after the last frame: its stamp is waited for
+POLL_EVERY = 10  # samples between two looks for ``done``
+POLL_TIMEOUT_S = 1e-5
 
 
 def _paced(rate_hz: float, count: int):
@@ -80,7 +83,7 @@ def wrench(args: argparse.Namespace) -> None:
     period_ns = round(1e9 / args.rate_hz)
     force_n = case.wrench_force(args.constant_scene_s)
     start_mono_ns, start_rt_ns = time.monotonic_ns(), time.time_ns()
-    seq = 0
+    seq = polled = 0
     stop_at_ns: int | None = None
     while stop_at_ns is None or time.monotonic_ns() < stop_at_ns:
         elapsed_ns = time.monotonic_ns() - start_mono_ns
@@ -92,12 +95,17 @@ def wrench(args: argparse.Namespace) -> None:
                          torque_nm=(0.0, 0.0, 0.0), status=0, valid=True)
             node.send_output("wrench", as_array(encode(msg)))
             seq += 1
+        if stop_at_ns is None and seq >= polled + POLL_EVERY:  # about every 20 ms at 500 Hz
+            polled = seq
+            event = node.next(timeout=POLL_TIMEOUT_S)
+            if event is not None and event["type"] == "INPUT" and event["id"] == "done":
+                stop_at_ns = time.monotonic_ns() + int(WRENCH_GRACE_S * 1e9)
+            elif event is None or event["type"] == "STOP":
+                break
+        # slept, not waited in node.next(): here each next() with a timeout costs about
+        # 40 us of CPU more than a sleep (measured), a cost of this node, not of dora's transport
         wait_ns = period_ns - (time.monotonic_ns() - start_mono_ns) % period_ns
-        event = node.next(timeout=max(wait_ns, 10_000) / 1e9)  # the wait between samples
-        if event is not None and event["type"] == "INPUT" and event["id"] == "done" and stop_at_ns is None:
-            stop_at_ns = time.monotonic_ns() + int(WRENCH_GRACE_S * 1e9)
-        elif event is not None and event["type"] == "STOP" and stop_at_ns is None:
-            break
+        time.sleep(wait_ns / 1e9)
 
 
 def estimator(args: argparse.Namespace) -> None:
