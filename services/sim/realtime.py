@@ -37,7 +37,7 @@ from common import keys
 from common.access import default_credentials_path, ensure_credentials
 from common.canbus import LoopbackCanBus
 from common.errors import SlipgripError
-from common.messages import Estop, MotorState, SimTruth, SlipEstimate, decode, encode
+from common.messages import Estop, MotorState, SimTruth, decode, encode
 from common.runtime import MSGPACK, query
 from services.launcher import ProcessGroup
 from services.sim.scenario_config import Scenario
@@ -105,23 +105,27 @@ def _camera_args(scn: Scenario) -> list[str]:
 
 class _Watch:
     """The latest truth, the first wrench and a disabled drive, from the group's session
-    (callbacks only store)."""
+    (callbacks only store). The truth comes at its 500 Hz: each one is decoded only
+    while ``follow_grip`` is set (the start-up grip is being watched); after that the
+    callback keeps the payload and ``truth`` decodes the latest when it is asked."""
 
     def __init__(self) -> None:
-        self.truth: SimTruth | None = None
+        self._truth_payload: bytes | None = None
+        self.follow_grip = True
         self.wrench_seen = threading.Event()
         self.drive_disabled = threading.Event()
         self.grips: deque[tuple[float, float]] = deque(maxlen=2000)  # (monotonic s, grip N)
-        self.last_reason: str | None = None
-        self.estimates = 0
 
-    def on_slip(self, sample: zenoh.Sample) -> None:
+    @property
+    def truth(self) -> SimTruth | None:
+        """The latest truth, None before the first (or if it does not decode)."""
+        payload = self._truth_payload
+        if payload is None:
+            return None
         try:
-            est = decode(sample.payload.to_bytes(), SlipEstimate)
-        except Exception:
-            return
-        self.last_reason = est.reason
-        self.estimates += 1
+            return decode(payload, SimTruth)
+        except Exception:  # a bad truth is not ours to judge here
+            return None
 
     def grip_settled(self, target_n: float, window_s: float = 0.3, tolerance: float = 0.01) -> bool:
         """The grip has stayed within ``tolerance`` of ``target_n`` for ``window_s``."""
@@ -137,23 +141,28 @@ class _Watch:
             return
 
     def on_truth(self, sample: zenoh.Sample) -> None:
+        payload = self._truth_payload = sample.payload.to_bytes()
+        if not self.follow_grip:
+            return
         try:
-            self.truth = decode(sample.payload.to_bytes(), SimTruth)
+            grip_n = decode(payload, SimTruth).grip_force_n
         except Exception:  # a bad truth is not ours to judge here
             return
-        self.grips.append((time.monotonic(), self.truth.grip_force_n))
+        self.grips.append((time.monotonic(), grip_n))
 
     def on_wrench(self, sample: zenoh.Sample) -> None:
         self.wrench_seen.set()
 
 
-def _wait(condition: Callable[[], bool], timeout_s: float, what: str, group: ProcessGroup, log_of: str) -> None:
-    """Wait for ``condition`` (polled); raises SlipgripError naming ``what`` and a log."""
+def _wait(condition: Callable[[], bool], timeout_s: float, what: str, group: ProcessGroup, log_of: str,
+          poll_s: float = 0.05) -> None:
+    """Wait for ``condition`` (polled every ``poll_s``); raises SlipgripError naming ``what``
+    and a log."""
     deadline = time.monotonic() + timeout_s
     while not condition():
         if time.monotonic() > deadline:
             raise SlipgripError(f"timed out after {timeout_s:g} s waiting for {what}; see {group.log_path(log_of)}")
-        time.sleep(0.02)
+        time.sleep(poll_s)
 
 
 def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tuple[int, float]:
@@ -180,8 +189,6 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
         subs = [
             session.declare_subscriber(keys.full_key(group.rig, keys.SIM_TRUTH), watch.on_truth),
             session.declare_subscriber(keys.full_key(group.rig, keys.WRENCH), watch.on_wrench),
-            session.declare_subscriber(keys.full_key(group.rig, keys.MOTOR_STATE), watch.on_motor_state),
-            session.declare_subscriber(keys.full_key(group.rig, keys.SLIP), watch.on_slip),
         ]
         try:
             group.wait_alive(["sim", "recorder"], timeout_s=STARTUP_TIMEOUT_S)
@@ -190,6 +197,7 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
             if not watch.wrench_seen.wait(STARTUP_TIMEOUT_S):
                 raise SlipgripError(f"no wrench from the force service in {STARTUP_TIMEOUT_S:g} s; "
                                     f"see {group.log_path('force')}")
+            subs.pop().undeclare()  # the first wrench was all it was for (500 Hz after it)
             # the drive's heartbeat watchdog is a real drive's safety; here every process
             # shares two cores, where a thread can stall for a few hundred ms under load
             group.start("motor", "services.motor", [
@@ -209,6 +217,7 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
             # would on a real rig, and start the load only when it is in.
             _wait(lambda: watch.grip_settled(scn.controller.initial_grip_force_n), STARTUP_TIMEOUT_S,
                   "the start-up grip to settle", group, "sim")
+            watch.follow_grip = False
             reply = json.loads(query(session, keys.full_key(group.rig, "estimator/template"), timeout_s=5.0))
             if reply.get("status") != "registering":
                 raise SlipgripError(f"the estimator refused a new template before the load: {reply}")
@@ -218,7 +227,8 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
                 stats = json.loads(query(session, keys.full_key(group.rig, "estimator/stats"), timeout_s=5.0))
                 return bool(stats["template"]["state"] == "registered")
 
-            _wait(template_in, STARTUP_TIMEOUT_S, "the neutral template", group, "estimator")
+            # a query a poll: not at the grip's 20 Hz (the registration takes some 8 s)
+            _wait(template_in, STARTUP_TIMEOUT_S, "the neutral template", group, "estimator", poll_s=0.2)
             reply = json.loads(query(session, keys.full_key(group.rig, "sim/start"), timeout_s=5.0))
             start_ns = int(reply["start_ns"])
             bar = Progress(f"[{scn.name} real time]", scn.duration_s, progress)
@@ -237,6 +247,8 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
             # the operator's stop: the drive must answer it (quick stop, disabled) while
             # everything is still recorded
             watch.drive_disabled.clear()
+            subs.append(session.declare_subscriber(keys.full_key(group.rig, keys.MOTOR_STATE),
+                                                   watch.on_motor_state))
             session.put(keys.full_key(group.rig, keys.ESTOP),
                         encode(Estop(stamp_ns=time.time_ns(), reason=END_OF_SCENARIO)),
                         encoding=zenoh.Encoding(MSGPACK))

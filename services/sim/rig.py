@@ -92,6 +92,8 @@ class RigService:
         self._estopped = False
         self._wrench = self.world.wrench()
         self._world_ns: int | None = None
+        self._steps_per_truth = 0  # 0: the truth has a timer of its own
+        self._ticks = 0
 
     # ------------------------------------------------------------------ wiring
     def attach(self, rt: Runtime) -> None:
@@ -100,8 +102,15 @@ class RigService:
         if not s.start_on_query:
             self._t0_ns = rt.now_ns()
         rt.queryable("sim/start", self.on_start_query)
-        rt.every(1.0 / s.physics_rate_hz, self.on_physics)
-        rt.every(1.0 / s.truth_rate_hz, self.on_truth)
+        steps_per_truth = s.physics_rate_hz / s.truth_rate_hz
+        if abs(steps_per_truth - round(steps_per_truth)) < 1e-9:
+            # one timer for both, one wake-up of the service thread instead of two, in
+            # the two timers' order: where they fell due together the truth ran first
+            self._steps_per_truth = round(steps_per_truth)
+            rt.every(1.0 / s.physics_rate_hz, self._on_physics_and_truth)
+        else:
+            rt.every(1.0 / s.physics_rate_hz, self.on_physics)
+            rt.every(1.0 / s.truth_rate_hz, self.on_truth)
         if s.devices == "direct":
             rt.subscribe(keys.CURRENT_CMD, CurrentCommand, self.on_current_cmd)
             rt.subscribe(keys.ESTOP, Estop, self.on_estop)
@@ -157,6 +166,12 @@ class RigService:
             angle = self.world.position_m / t.pinion_radius_m * t.gear_ratio
             rate = self.world.velocity_m_s / t.pinion_radius_m * t.gear_ratio
             self.drive.set_shaft_motion(angle, rate)
+
+    def _on_physics_and_truth(self) -> None:
+        self._ticks += 1
+        if self._ticks % self._steps_per_truth == 0:
+            self.on_truth()  # of the step before, as with its own timer
+        self.on_physics()
 
     def on_truth(self) -> None:
         assert self.rt is not None
