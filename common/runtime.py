@@ -127,6 +127,15 @@ class Runtime(ABC):
         counted in ``rejected``, logged (rate-limited) and dropped."""
 
     @abstractmethod
+    def subscribe_latest(self, key: str, cls: type[M]) -> Callable[[], tuple[M, int] | None]:
+        """Keep the newest ``cls`` on ``key``; returns ``latest()`` -> (message, receive
+        ns) of the newest sample, or None before any (or while the newest is bad).
+        Nothing runs on the service thread per sample, and a sample is decoded only
+        when ``latest()`` is called on it: for a key faster than its reader needs (the
+        500 Hz truth a 25 fps camera renders). A bad payload is counted in ``rejected``
+        when it is read; one overwritten before it was read is never judged."""
+
+    @abstractmethod
     def subscribe_raw(self, key_expr: str, handler: Callable[[str, bytes, int], None]) -> None:
         """Call ``handler(full_key, payload, recv_ns)`` for every sample on the *full*
         key expression ``key_expr`` (e.g. ``slipgrip/rig0/**``); no decoding."""
@@ -274,6 +283,34 @@ class _BaseRuntime(Runtime):
         except MessageError as err:
             self._reject(label, err.reason)
             return None
+
+    def subscribe_latest(self, key: str, cls: type[M]) -> Callable[[], tuple[M, int] | None]:
+        limit = max_payload_bytes(cls)
+        newest: list[tuple[str, bytes, int] | None] = [None]  # swapped whole: thread-safe
+        read: list[tuple[tuple[str, bytes, int], M | None]] = []  # the last one decoded
+
+        def store(full_key: str, payload: bytes, recv_ns: int) -> None:
+            self._count(self._in, self._label(full_key))
+            newest[0] = (full_key, payload, recv_ns)
+
+        def latest() -> tuple[M, int] | None:
+            sample = newest[0]
+            if sample is None:
+                return None
+            if not read or read[0][0] is not sample:
+                full_key, payload, _ = sample
+                msg = self._screen(self._label(full_key), cls, limit, len(payload), lambda: payload)
+                read[:] = [(sample, msg)]
+            msg = read[0][1]
+            return None if msg is None else (msg, sample[2])
+
+        self._add_latest(keys.full_key(self.rig, key), store)
+        return latest
+
+    def _add_latest(self, key_expr: str, store: Callable[[str, bytes, int], None]) -> None:
+        """Call ``store(full_key, payload, recv_ns)`` for every sample, from any thread;
+        by default as a subscription (a backend may call it where the sample arrives)."""
+        self._add_subscription(key_expr, store)
 
     def subscribe_raw(self, key_expr: str, handler: Callable[[str, bytes, int], None]) -> None:
         def deliver(full_key: str, payload: bytes, recv_ns: int) -> None:
@@ -657,6 +694,13 @@ class ZenohRuntime(_BaseRuntime):
             recv_ns = time.time_ns()
             payload = sample.payload.to_bytes()
             self._enqueue(deliver, str(sample.key_expr), payload, recv_ns, size=len(payload))
+
+        self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
+
+    def _add_latest(self, key_expr: str, store: Callable[[str, bytes, int], None]) -> None:
+        # on zenoh's thread: no work queued, no wake-up of the service thread
+        def on_sample(sample: zenoh.Sample) -> None:
+            store(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
 
         self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
 

@@ -242,8 +242,16 @@ class Camera(ABC):
         """Release the device. Safe to call twice or without ``connect()``."""
 
     def subscriptions(self) -> list[tuple[str, type[Message], Callable[[Any], None]]]:
-        """Keys this camera needs from the bus, as ``(key, message class, handler)``;
-        the service subscribes them. Only the simulated camera has any."""
+        """Keys this camera needs every message of, as ``(key, message class, handler)``;
+        the service subscribes them. None by default."""
+        return []
+
+    def latest_subscriptions(
+        self,
+    ) -> list[tuple[str, type[Message], Callable[[Callable[[], Any]], None]]]:
+        """Keys this camera needs only the newest message of, when it captures, as
+        ``(key, message class, take)``: the service calls ``take(latest)`` with the
+        reader of ``Runtime.subscribe_latest``. Only the simulated camera has any."""
         return []
 
     def describe(self) -> str:

@@ -94,6 +94,8 @@ class CameraService:
         logger.info("camera: publishing %s on %s", self.camera.describe(), keys.FRAME)
         for key, cls, handler in self.camera.subscriptions():
             rt.subscribe(key, cls, handler)
+        for key, cls, take in self.camera.latest_subscriptions():
+            take(rt.subscribe_latest(key, cls))
         self._last_frame_mono = time.monotonic()
         if self.camera.blocking:
             self._reader = threading.Thread(

@@ -37,6 +37,7 @@ import numpy as np
 
 from common import keys
 from common.errors import DeviceError
+from common.messages import SimTruth
 from common.render import render_contact
 
 from .camera import Camera, ClockNs, FrameNotReady, SimCameraConfig
@@ -93,8 +94,11 @@ def render_truth(truth: Any, config: SimCameraConfig, rng: np.random.Generator) 
 class SimCamera(Camera):
     """A ``Camera`` rendering ``sim/truth``; see the module docstring.
 
-    The service subscribes ``subscriptions()`` and hands each truth to
-    ``on_truth``; ``read()`` never blocks.
+    The service hands it the reader of the newest truth (``latest_subscriptions``):
+    the truth comes at the simulator's 500 Hz and a frame needs one, so a truth is
+    decoded only when a frame is rendered from it, and none wakes the service
+    between frames. ``on_truth`` takes one directly (tests, other wiring).
+    ``read()`` never blocks.
     """
 
     blocking = False
@@ -106,6 +110,7 @@ class SimCamera(Camera):
         self._rng = np.random.default_rng(config.seed)
         self._truth: Any = None
         self._truth_ns = 0  # when the latest truth arrived, on clock_ns
+        self._latest_truth: Callable[[], tuple[Any, int] | None] | None = None
         self._last_stamp_ns = 0  # of the last frame handed out
         self.truths_received = 0
 
@@ -125,10 +130,13 @@ class SimCamera(Camera):
             raise DeviceError("sim camera is already connected")
         self._connected = True
 
-    def subscriptions(self) -> list[tuple[str, type[Message], Callable[[Any], None]]]:
-        from common.messages import SimTruth
+    def latest_subscriptions(
+        self,
+    ) -> list[tuple[str, type[Message], Callable[[Callable[[], Any]], None]]]:
+        return [(keys.SIM_TRUTH, SimTruth, self._take_truth_reader)]
 
-        return [(keys.SIM_TRUTH, SimTruth, self.on_truth)]
+    def _take_truth_reader(self, latest: Callable[[], tuple[Any, int] | None]) -> None:
+        self._latest_truth = latest
 
     def on_truth(self, truth: Any) -> None:
         """Take ``truth`` (a SimTruth) as the world the next frames show."""
@@ -140,6 +148,10 @@ class SimCamera(Camera):
         if not self._connected:
             raise DeviceError("sim camera is not connected; call connect() first")
         now_ns = self.clock_ns()
+        newest = self._latest_truth() if self._latest_truth is not None else None
+        if newest is not None and newest[0] is not self._truth:
+            self._truth, self._truth_ns = newest
+            self.truths_received += 1
         if self._truth is None:
             raise FrameNotReady(f"no {keys.SIM_TRUTH} yet; is the sim service running?")
         age_s = (now_ns - self._truth_ns) / 1e9
