@@ -22,10 +22,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
 import http.client
 import logging
 import os
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
@@ -237,6 +239,20 @@ _LOOPBACK_ADDRESS = "127.0.0.1"
 # IP_MULTICAST_ALL (linux/in.h), absent from Python's socket module: 0 = deliver to this
 # socket only the groups it joined itself, on the interface it joined them on
 _IP_MULTICAST_ALL = 49
+# SO_ATTACH_FILTER (asm-generic/socket.h), also absent: a classic BPF socket filter
+_SO_ATTACH_FILTER = 26
+
+
+def _drop_source_port_filter(port: int) -> bytes:
+    """A classic BPF program for a UDP socket (its data starts at the UDP header):
+    drop a datagram whose source port is ``port``, accept the rest."""
+    program = (
+        (0x28, 0, 0, 0),  # ldh [0]: the source port
+        (0x15, 0, 1, port),  # jeq #port: next, else skip one
+        (0x06, 0, 0, 0),  # ret #0: drop
+        (0x06, 0, 0, 0xFFFFFFFF),  # ret #-1: the whole datagram
+    )
+    return b"".join(struct.pack("HBBI", *insn) for insn in program)
 
 
 def parse_loopback_channel(channel: str) -> tuple[str, int]:
@@ -265,7 +281,9 @@ class _LoopbackMulticast(GeneralPurposeUdpMulticastBus):
     127.0.0.1, multicast out of 127.0.0.1 with TTL 0 (a datagram with TTL 0 leaves no
     host) and multicast loopback on. Every member receives its own datagrams as well
     (the kernel loops them back to every socket of the group); they carry the sending
-    socket's address and are dropped, so a bus, as on CAN, does not hear itself.
+    socket's address and are dropped, so a bus, as on CAN, does not hear itself: in
+    the kernel by a socket filter on their source port where it can be attached
+    (Linux), so they wake nobody, else in ``recv``.
     """
 
     def __init__(self, group: str, port: int) -> None:
@@ -317,6 +335,11 @@ class _LoopbackMulticast(GeneralPurposeUdpMulticastBus):
                 self.timestamp_nanosecond = True
             except OSError:
                 self.timestamp_nanosecond = False
+            if sys.platform.startswith("linux"):
+                program = ctypes.create_string_buffer(_drop_source_port_filter(self._own_address[1]))
+                fprog = struct.pack("HL", 4, ctypes.addressof(program))  # struct sock_fprog
+                with contextlib.suppress(OSError):  # recv drops them then
+                    sock.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER, fprog)
             sock.bind((self.group, self.port))  # this group's datagrams only
             membership = socket.inet_aton(self.group) + socket.inet_aton(_LOOPBACK_ADDRESS)
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, membership)

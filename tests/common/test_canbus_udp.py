@@ -105,3 +105,18 @@ def test_a_bad_channel_is_refused(channel: str) -> None:
         parse_loopback_channel(channel)
     with pytest.raises(DeviceError, match="udp_loopback"):
         open_bus(CanSettings(LOOPBACK_UDP_INTERFACE, channel or None))
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the socket filter is Linux's")
+def test_own_frames_are_dropped_in_the_kernel() -> None:
+    # read the receiving socket itself, past recv()'s own check: the filter dropped them
+    with LoopbackCanBus() as bus, open_bus(bus.settings) as a, open_bus(bus.settings) as b:
+        b.send(can.Message(arbitration_id=0x2, data=b"\x02", is_extended_id=False))
+        assert b.recv(0.0) is None
+        a.send(can.Message(arbitration_id=0x1, data=b"\x01", is_extended_id=False))
+        got = a.recv(5.0)
+        assert got is not None and got.arbitration_id == 0x2  # b's frame, queued first
+        raw = a._multicast._socket
+        raw.setblocking(False)
+        with pytest.raises(BlockingIOError):
+            raw.recv(4096)  # a's own frame never reached its socket
