@@ -236,6 +236,12 @@ LOOPBACK_UDP_INTERFACE = "udp_loopback"
 #: never sent beyond this host anyway (TTL 0, loopback interface only). Buses differ by port.
 LOOPBACK_UDP_GROUP = "239.255.74.16"
 _LOOPBACK_ADDRESS = "127.0.0.1"
+#: receive buffer asked of each member's socket: a CAN frame is one datagram that holds
+#: about 1 kB of socket memory, so the default 208 kB overflows (and drops frames, where
+#: a TCP relay would only delay them) after some 200 frames that a starved process did
+#: not read; 4 MiB (the kernel caps it at net.core.rmem_max) holds seconds of the rig's
+#: busiest bus (1500 frames a second)
+LOOPBACK_RCVBUF_BYTES = 4 * 1024 * 1024
 # IP_MULTICAST_ALL (linux/in.h), absent from Python's socket module: 0 = deliver to this
 # socket only the groups it joined itself, on the interface it joined them on
 _IP_MULTICAST_ALL = 49
@@ -328,6 +334,7 @@ class _LoopbackMulticast(GeneralPurposeUdpMulticastBus):
             if hasattr(socket, "SO_REUSEPORT"):
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
             self._bind_to_loopback_device(sock)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, LOOPBACK_RCVBUF_BYTES)
             if sys.platform.startswith("linux"):
                 sock.setsockopt(socket.IPPROTO_IP, _IP_MULTICAST_ALL, 0)
             try:

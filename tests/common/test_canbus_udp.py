@@ -88,6 +88,9 @@ def test_sockets_stay_on_the_loopback_interface() -> None:
         interface = send.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, 4)
         assert socket.inet_ntoa(interface) == "127.0.0.1"
         assert recv.getsockname() == (LOOPBACK_UDP_GROUP, bus.port)
+        rmem_max = int(Path("/proc/sys/net/core/rmem_max").read_text())
+        # the kernel doubles what it grants (bookkeeping); a starved reader loses nothing soon
+        assert recv.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) >= min(rmem_max, 4 << 20)
         # the group is joined on lo and nowhere else (/proc/net/igmp, groups in host order hex)
         group_hex = socket.inet_aton(LOOPBACK_UDP_GROUP)[::-1].hex().upper()
         devices = []
