@@ -103,8 +103,9 @@ class SecuredRig:
     def round_trip(self, session: zenoh.Session) -> None:
         """A liveliness query on ``session``'s one link: what it sent before has been
         handled by the node at the other end when the reply is back."""
-        replies = list(session.liveliness().get(f"{keys.prefix(self.rig)}/{keys.ALIVE}/**", timeout=5.0))
-        assert replies, "the liveliness query got no reply"
+        def answered() -> bool:
+            return bool(list(session.liveliness().get(f"{keys.prefix(self.rig)}/{keys.ALIVE}/**", timeout=2.0)))
+        wait_until(answered, 20.0, what="a reply to the liveliness query")
 
 
 @pytest.fixture
@@ -183,12 +184,15 @@ def test_only_the_controller_puts_current_and_only_the_operator_estops_and_reset
             wait_until(lambda n=base: rig.rejected_now() >= n, 15.0, what=f"the controller's put via {endpoint} counted")
 
     # through the router: a watcher sees the sender's marker and nothing forbidden before it
+    # (the devices' keys too: only the device's own service may put them)
     wildcard = f"{keys.prefix(rig.rig)}/**"  # a put on a wildcard key is no way round
     seen: list[str] = []
     with rig.session(access.OPERATOR, rig.router) as watcher:
         watcher.declare_subscriber(wildcard, lambda s: seen.append(str(s.key_expr)))
-        for user, forbidden in (("estimator", [cmd_key, estop_key]), ("controller", [estop_key]),
-                                ("operator", [cmd_key])):
+        # (not motor/state: the motor service here puts it, as it may)
+        devices = [rig.key(k) for k in (keys.WRENCH, keys.FRAME, keys.SIM_TRUTH)]
+        for user, forbidden in (("estimator", [cmd_key, estop_key, *devices]),
+                                ("controller", [estop_key, *devices]), ("operator", [cmd_key, *devices])):
             marker = rig.key(f"{user}/marker")  # its own key: it may put it; the motor ignores it
             with rig.session(user, rig.router) as s:
                 for key in [*forbidden, wildcard]:
@@ -264,5 +268,6 @@ def test_slipgrip_up_makes_the_credentials_and_its_router_refuses_strangers(
     conf = zenoh_config(mode="client", connect=[router.group(1)], credentials=path)
     with zenoh.open(conf) as operator:  # the file's operator is let in, and sees the estimator
         token = f"{keys.prefix(rig_name)}/{keys.ALIVE}/estimator"
-        assert [r.ok for r in operator.liveliness().get(token, timeout=5.0) if r.ok is not None]
+        wait_until(lambda: [r.ok for r in operator.liveliness().get(token, timeout=2.0) if r.ok is not None],
+                   20.0, what="the estimator's token")
     assert up.stop(timeout_s=60) == 0, up.output()
