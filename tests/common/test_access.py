@@ -271,3 +271,30 @@ def test_slipgrip_up_makes_the_credentials_and_its_router_refuses_strangers(
         wait_until(lambda: [r.ok for r in operator.liveliness().get(token, timeout=2.0) if r.ok is not None],
                    20.0, what="the estimator's token")
     assert up.stop(timeout_s=60) == 0, up.output()
+
+
+def test_a_zenoh_config_file_stays_the_base_and_credentials_override_its_auth(tmp_path: Path) -> None:
+    creds = access.ensure_credentials(tmp_path / "creds")
+    conf_file = tmp_path / "zenoh.json5"
+    conf_file.write_text(json.dumps({
+        "mode": "peer",
+        "listen": {"endpoints": ["tcp/127.0.0.1:0"]},
+        "transport": {"auth": {"usrpwd": {"user": "someone", "password": "else"}},
+                      "link": {"tx": {"lease": 4321}}},
+    }))
+    conf = zenoh_config(mode="peer", config_file=str(conf_file), credentials=creds.path, user="motor")
+
+    def get(key: str) -> object:
+        return json.loads(conf.get_json(key))
+
+    assert get("transport/link/tx/lease") == 4321  # the file's own settings are kept
+    assert get("transport/auth/usrpwd/user") == "motor"
+    assert get("transport/auth/usrpwd/dictionary_file") == str(creds.path)
+    acl = get("access_control")
+    assert isinstance(acl, dict) and acl["enabled"] and acl["default_permission"] == "deny"
+    assert [s["zids"] for s in acl["subjects"] if s["id"] == "router-link"] == [[creds.router_zid]]
+    router = zenoh_config(mode="router", listen=["tcp/127.0.0.1:0"], credentials=creds.path, user="router")
+    assert json.loads(router.get_json("id")) == creds.router_zid
+    client = zenoh_config(connect=["tcp/127.0.0.1:7447"], credentials=creds.path)  # a peer without --listen
+    assert json.loads(client.get_json("mode")) == "client"
+    assert json.loads(client.get_json("access_control/enabled")) is False  # it accepts no links
