@@ -7,12 +7,15 @@ one of each per slip estimate; the start-up grip every ``startup_period_s`` unti
 the first estimate arrives.
 
 Resuming: a controller that starts while the drive holds an object (it was
-restarted) must not command less than the drive holds. So it first waits up to
-``resume_wait_ms`` for a ``motor/state`` and starts from the larger of the grip the
+restarted) must not command less than the drive holds. So it first waits for a
+``motor/state``, up to ``resume_wait_ms`` after the first wrench or estimate it hears
+(``RESUME_WAIT_UNHEARD_FACTOR`` times that after its start while it hears nothing),
+and starts from the larger of the grip the
 drive holds (its actual current through the transmission) and the start-up grip;
 without a ``motor/state`` in time (or from a drive not enabled) it starts from the
 start-up grip. It commands nothing while it waits (the motor service holds the
-last current), and an estimate that arrives first ends the wait. The log says
+last current) and acts on no estimate: an estimate that arrives first does not
+end the wait, except one of gross slip (the reflex acts at once). The log says
 which grip it used.
 """
 
@@ -37,6 +40,9 @@ log = logging.getLogger(__name__)
 #: a drive holding no more than the start-up grip plus this (the round trip
 #: force -> current -> force) starts from the start-up grip, N
 RESUME_TOLERANCE_N = 1e-6
+#: with nothing heard on the bus, the wait for motor/state ends this many resume waits
+#: after start-up (see ControllerService._resume_deadline)
+RESUME_WAIT_UNHEARD_FACTOR = 5
 
 
 @dataclass(frozen=True)
@@ -85,15 +91,31 @@ class ControllerService:
         #: where the first grip came from: None while waiting, then "motor/state"
         #: or "start-up grip" (see the module docstring)
         self.resumed_from: str | None = None
-        self._resume_deadline_ns = 0
+        self._started_ns = 0
+        self._first_heard_ns: int | None = None  # the first wrench or estimate
 
     def attach(self, rt: Runtime) -> None:
         self.rt = rt
-        self._resume_deadline_ns = rt.now_ns() + int(self.settings.resume_wait_ms * 1e6)
+        self._started_ns = rt.now_ns()
         rt.subscribe(keys.SLIP, SlipEstimate, self.on_slip)
         rt.subscribe(keys.WRENCH, Wrench, self.on_wrench)
         rt.subscribe(keys.MOTOR_STATE, MotorState, self.on_motor_state)
         rt.every(self.settings.startup_period_s, self.on_startup_tick)
+
+    def _resume_deadline(self, now_ns: int) -> int:
+        """When the wait for ``motor/state`` ends: ``resume_wait_ms`` after the first
+        wrench or estimate heard (the subscriptions are live by then: on a loaded
+        machine a restarted controller heard nothing for over 1 s after its start,
+        and commanded its start-up grip against the 27 N held), or, hearing nothing,
+        ``RESUME_WAIT_UNHEARD_FACTOR`` times that after start-up."""
+        wait_ns = int(self.settings.resume_wait_ms * 1e6)
+        if self._first_heard_ns is None:
+            return self._started_ns + RESUME_WAIT_UNHEARD_FACTOR * wait_ns
+        return self._first_heard_ns + wait_ns
+
+    def _heard(self, now_ns: int) -> None:
+        if self._first_heard_ns is None:
+            self._first_heard_ns = now_ns
 
     def on_motor_state(self, msg: MotorState) -> None:
         """The first ``motor/state`` sets the grip to resume from; later ones are ignored."""
@@ -118,6 +140,12 @@ class ControllerService:
         self.core.grip_force_n = grip_force_n
         log.info("starting from %.2f N (%s): %s", grip_force_n, source, why)
 
+    def _no_motor_state(self) -> str:
+        if self._first_heard_ns is None:
+            return (f"no motor/state, wrench or estimate within "
+                    f"{RESUME_WAIT_UNHEARD_FACTOR * self.settings.resume_wait_ms:.0f} ms")
+        return f"no motor/state within {self.settings.resume_wait_ms:.0f} ms of the first wrench or estimate"
+
     def _resume_by_default(self, why: str) -> None:
         if self.resumed_from is None:
             self._resume("start-up grip", self.settings.initial_grip_force_n, why)
@@ -131,6 +159,8 @@ class ControllerService:
         return self.stamps.reject(what, stamp_ns, self.rt.now_ns(), self.rt.report_error)
 
     def on_wrench(self, msg: Wrench) -> None:
+        assert self.rt is not None
+        self._heard(self.rt.now_ns())
         if not msg.valid or self._bad_stamp("wrench", msg.stamp_ns):
             return
         decision = self.core.on_load(math.hypot(msg.force_n[0], msg.force_n[1]), msg.stamp_ns)
@@ -143,20 +173,29 @@ class ControllerService:
         if self.estimates_seen == 0 and self.rt is not None:
             now = self.rt.now_ns()
             if self.resumed_from is None:
-                if now < self._resume_deadline_ns:
+                if now < self._resume_deadline(now):
                     return
-                self._resume_by_default(
-                    f"no motor/state within {self.settings.resume_wait_ms:.0f} ms")
+                self._resume_by_default(self._no_motor_state())
             self._publish(Decision(self.core.grip_force_n, self.core.current_a(), False, "startup", None),
                           math.nan, now)
 
     def on_slip(self, msg: SlipEstimate) -> None:
         assert self.rt is not None
+        self._heard(self.rt.now_ns())
         if self._bad_stamp("estimate", msg.stamp_ns):
             return
-        self._resume_by_default("an estimate came before any motor/state")
+        gross_slip = not msg.valid and msg.reason == "gross_slip"
+        if self.resumed_from is None and not gross_slip:
+            if self.rt.now_ns() < self._resume_deadline(self.rt.now_ns()):
+                # still waiting for motor/state (the motor holds the last current): an
+                # estimate that comes first does not end the wait (issue 14: a restart
+                # under slipgrip up heard the estimator 0.3 s before the motor and
+                # commanded the 5 N start-up grip against 28 N held)
+                return
+            self._resume_by_default(self._no_motor_state())
+        self._resume_by_default("gross slip before any motor/state")
         self.estimates_seen += 1
-        if not msg.valid and msg.reason == "gross_slip":
+        if gross_slip:
             decision = self.core.on_gross_slip(msg.stamp_ns)
             log.warning("gross slip at frame %s: reflex, grip %.2f N", msg.frame_seq, decision.grip_force_n)
             self._publish(decision, msg.phi, msg.stamp_ns)
@@ -220,7 +259,8 @@ def add_controller_args(parser: argparse.ArgumentParser) -> None:
                    help="on gross slip (the dot moved) grip (1 + gain) times harder at once; 0: off "
                         "(%(default)s)")
     g.add_argument("--resume-wait-ms", type=float, default=1000.0,
-                   help="at start-up, wait this long for motor/state and start from the grip "
+                   help="at start-up, wait this long after the first wrench or estimate (5 times "
+                        "this after start-up if none comes) for motor/state, and start from the grip "
                         "the drive holds if it is more than the start-up grip (%(default)s ms)")
     g.add_argument("--own-grip-guard", choices=("on", "off"), default="off",
                    help="at a steady load, bound a phi that rose only because the grip rose to what "

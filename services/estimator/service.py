@@ -87,6 +87,15 @@ WAITING_FOR_UNLOADED = "waiting_for_unloaded_contact"
 #: the reasons of the frames answered while there is no template
 TEMPLATE_REASONS = ("registering_template", "re_registering_template", WAITING_FOR_UNLOADED)
 STATS_KEY = "estimator/stats"
+#: a frame whose seq is this far past the previous one, at most, is the same camera's
+#: (frames lost between them); see EstimatorService._drop_frame
+MAX_SEQ_STEP = 100
+#: a frame of another run of seq stamped this long after the followed camera's newest
+#: is taken up (a restarted camera, which takes longer than this to come back); earlier,
+#: it is dropped as another publisher's. 0.5 s was too short on a loaded 2-core machine:
+#: the camera process, starved for 0.52 s, lost the estimator to a second publisher
+PUBLISHER_SILENT_S = 2.0
+DROP_REPORT_PERIOD_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -228,6 +237,8 @@ class EstimatorService:
         self.gross_slips = 0
         self.dropped_too_old = 0
         self.dropped_duplicate = 0
+        self.dropped_other_publisher = 0
+        self._reported_drops = (0, 0, 0, 0)
         self.published = 0
         self.stamps = StampCheck()  # frames and wrenches from the wrong clock (common.clock)
         self._history: HistoryEstimator | None = None
@@ -253,6 +264,7 @@ class EstimatorService:
         rt.subscribe(keys.FRAME, Frame, self.on_frame)
         rt.queryable("estimator/template", self.on_template_query)
         rt.queryable(STATS_KEY, self.on_stats_query)
+        rt.every(DROP_REPORT_PERIOD_S, self._report_drops)
         if self.template is None and self.template_store:
             self._load_store(self.template_store)  # here, not in __init__: the log is set up by now
 
@@ -352,6 +364,8 @@ class EstimatorService:
         """``estimator/stats``: the template and the service's counters."""
         return {"template": self.template_status(), "published": self.published, "gross_slips": self.gross_slips,
                 "dropped_too_old": self.dropped_too_old, "dropped_duplicate": self.dropped_duplicate,
+                "dropped_other_publisher": self.dropped_other_publisher,
+                "queue_dropped": getattr(self.rt, "dropped", 0),
                 "rejected_stamps": dict(self.stamps.rejected),
                 "template_store": self.template_store}
 
@@ -479,13 +493,48 @@ class EstimatorService:
         self._resolve_pending(expire=True)
         self._offer_candidates(expire=True)
 
+    def _drop_frame(self, msg: Frame) -> bool:
+        """Whether ``msg`` is dropped, not answered (counted): a repeat or an older frame
+        of the camera followed (``dropped_duplicate``), or a frame of another publisher
+        on the key while the followed one goes on (``dropped_other_publisher``). zenoh
+        tells a subscriber no publisher id, so the run of ``seq`` tells them apart (as
+        the recorder's gaps do): a frame continues the followed run when its seq is
+        1 to ``MAX_SEQ_STEP`` past the previous one. Any other frame stamped
+        ``PUBLISHER_SILENT_S`` or more after the followed run's newest starts a run of
+        its own, then followed (a restarted camera, seq from 0)."""
+        last = self._last_frame
+        if last is None:
+            return False
+        step = msg.seq - last[0]
+        if step == 0 or (0 < step <= MAX_SEQ_STEP and msg.stamp_ns <= last[1]):
+            self.dropped_duplicate += 1  # a repeated or older frame is not new data
+            return True
+        if 0 < step <= MAX_SEQ_STEP:
+            return False
+        if msg.stamp_ns - last[1] >= PUBLISHER_SILENT_S * 1e9:
+            log.info("camera/frame: frame seq %s follows seq %s, stamped %.3f s later: a new run of seq "
+                     "(a restarted camera), followed", msg.seq, last[0], (msg.stamp_ns - last[1]) * 1e-9)
+            return False
+        self.dropped_other_publisher += 1
+        return True
+
+    def _report_drops(self) -> None:
+        """The frames dropped so far in the status' last_error, once a second while the
+        count grows (``slipgrip status`` shows it; ``estimator/stats`` has each count)."""
+        assert self.rt is not None
+        queue = getattr(self.rt, "dropped", 0)  # the runtime's hand-off queue, if it has one
+        now = (self.dropped_other_publisher, self.dropped_duplicate, self.dropped_too_old, queue)
+        if now == self._reported_drops:
+            return
+        self._reported_drops = now
+        self.rt.report_error(f"frames dropped: {sum(now[:3])} ({now[0]} of another publisher on camera/frame, "
+                             f"{now[1]} repeated or older, {now[2]} older than the wrench buffer); "
+                             f"{queue} frames and wrenches dropped with the service thread behind")
+
     def on_frame(self, msg: Frame) -> None:
         if self._bad_stamp("frame", msg.stamp_ns):
             return
-        if self._last_frame is not None and (
-            msg.seq == self._last_frame[0] or msg.stamp_ns <= self._last_frame[1]
-        ):
-            self.dropped_duplicate += 1  # a repeated or older frame is not new data
+        if self._drop_frame(msg):
             return
         self._last_frame = (msg.seq, msg.stamp_ns)
         assert self.rt is not None

@@ -50,10 +50,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="motor revolutions per pinion revolution (default 1)")
     g.add_argument("--pinion-radius-m", type=float, default=0.01,
                    help="pinion pitch radius for position/velocity in m (default 0.01)")
-    g.add_argument("--watchdog-ms", type=int, default=5000,
+    g.add_argument("--watchdog-ms", type=int, default=MasterConfig.watchdog_ms,
                    help="the drive keeps the last current this long after the master's "
                    "heartbeat stopped, then reacts as --abort-connection-option says "
-                   "(heartbeat consumer 0x1016; 0: off, hold for ever; default 5000)")
+                   "(heartbeat consumer 0x1016; 0: off, hold for ever; default %(default)s)")
     g.add_argument("--abort-connection-option", type=int, choices=(0, 1, 2, 3), default=3,
                    help="the drive's reaction after --watchdog-ms without a master (0x6007): "
                    "0 none (hold for ever), 1 fault, 2 disable voltage, 3 quick stop "

@@ -91,9 +91,10 @@ class MasterConfig:
     held while a supervisor restarts the service), before it reacts as
     ``abort_connection_option`` (0x6007: 0 no action = hold for ever, 1 fault,
     2 disable voltage, 3 quick stop) says. 0 disables the watch (hold for ever).
-    The default 5 s outlasts a supervised restart of the motor service on a
-    loaded machine (figures in README.md); after it the drive quick-stops to
-    0 A, because without the service no estop reaches it.
+    The default 30 s outlasts a supervised restart of the motor service on a
+    loaded machine (up to 13.4 s measured at load average 25-28 on 2 cores, where
+    5 s dropped the object; figures in README.md); after it the drive quick-stops
+    to 0 A, because without the service no estop reaches it.
     """
 
     node_id: int = 1
@@ -108,7 +109,7 @@ class MasterConfig:
     heartbeat_ms: int = 100
     feedback_timeout_s: float = 0.2
     master_node_id: int = 127
-    watchdog_ms: int = 5000
+    watchdog_ms: int = 30000
     abort_connection_option: int = int(obj.AbortConnectionOption.QUICK_STOP)
 
     def __post_init__(self) -> None:

@@ -39,8 +39,8 @@ def _status(*args: str) -> subprocess.CompletedProcess[str]:
 def test_status_lists_a_live_service_with_its_rates(running_rig: ProcessGroup) -> None:
     assert running_rig.router is not None
     router = running_rig.router
-    # the controller first waits up to --resume-wait-ms (1 s) for motor/state before it
-    # commands anything, so its rates show from the status after that
+    # the controller first waits for motor/state before it commands anything (hearing
+    # nothing on the bus, 5 x --resume-wait-ms: 5 s), so its rates show after that
     result = wait_until(
         lambda: (r := _status("--rig", running_rig.rig, "--connect", router)).returncode == 0
         and "out:controller/grip" in r.stdout and r,

@@ -22,7 +22,8 @@ from typing import Any, TypeVar
 import pytest
 import zenoh
 
-from common.messages import SimTruth, SlipEstimate, Wrench, decode
+from common.messages import CurrentCommand, MotorState, SimTruth, SlipEstimate, Wrench, decode
+from common.transport import zenoh_config
 from tests.conftest import ProcessManager, loopback_config, wait_until
 
 T = TypeVar("T")
@@ -30,19 +31,29 @@ HOLD_N = 2.74  # the demo's second load step (scenarios/demo.toml)
 
 
 class _Rig:
-    """sim/truth, force/wrench and estimator/slip as they arrive (callbacks only append)."""
+    """sim/truth, force/wrench, estimator/slip, motor/current_cmd and motor/state as they
+    arrive (callbacks only append)."""
 
     def __init__(self, session: zenoh.Session, rig: str) -> None:
+        self.session = session
+        #: another session on the rig as a given zenoh user (``_held`` sets it)
+        self.open_as: Callable[[str], zenoh.Session] = lambda user: session
         self.lock = threading.Lock()
         self.truths: list[tuple[float, SimTruth]] = []
         self.wrenches: list[tuple[float, Wrench]] = []
         self.estimates: list[tuple[float, SlipEstimate]] = []
+        self.commands: list[tuple[float, CurrentCommand]] = []
+        self.states: list[tuple[float, MotorState]] = []
         self.subs = [
             session.declare_subscriber(f"slipgrip/{rig}/sim/truth", self._on(self.truths, SimTruth)),
             session.declare_subscriber(f"slipgrip/{rig}/force/wrench", self._on(self.wrenches, Wrench)),
             session.declare_subscriber(
                 f"slipgrip/{rig}/estimator/slip", self._on(self.estimates, SlipEstimate)
             ),
+            session.declare_subscriber(
+                f"slipgrip/{rig}/motor/current_cmd", self._on(self.commands, CurrentCommand)
+            ),
+            session.declare_subscriber(f"slipgrip/{rig}/motor/state", self._on(self.states, MotorState)),
         ]
 
     def _on(self, into: list[tuple[float, Any]], cls: type[Any]) -> Callable[[zenoh.Sample], None]:
@@ -58,34 +69,72 @@ class _Rig:
             return [(ts, m) for ts, m in what if ts >= t]
 
 
+def _session_config(up: Any, router: str, user: str) -> zenoh.Config:
+    """A session on ``up``'s router as ``user``: with the credentials ``up`` printed
+    when it runs with access control (common.access), else a plain loopback one."""
+    creds = re.search(r"access control on, credentials (\S+)", up.output())
+    if creds is None:
+        return loopback_config(connect=[router])
+    return zenoh_config(mode="peer", connect=[router], credentials=creds.group(1), user=user)  # type: ignore[call-arg, unused-ignore]
+
+
 @contextlib.contextmanager
 def _held(processes: ProcessManager, tmp_path: Path, rig_name: str) -> Iterator[tuple[Any, _Rig]]:
-    """``slipgrip up --profile sim`` in the demo's 2.74 N hold (a second of it); yields
-    (the ``up`` process, the rig's streams). Stops ``up`` with SIGINT after."""
+    """``slipgrip up --profile sim`` in the demo's 2.74 N hold (a second of it, with valid
+    estimates); yields
+    (the ``up`` process, the rig's streams). Stops ``up`` with SIGINT after (also when
+    the test fails). ``rig.open_as(user)`` opens another session, closed at the end."""
     env = {"SLIPGRIP_RECORDING": str(tmp_path / "up.mcap"), "XDG_STATE_HOME": str(tmp_path / "state")}
+    # --timeout-s: a service's start-up took more than the default 30 s at load average 25
     up = processes.python(
         "-m", "services.cli", "up", "--profile", "sim", "--rig", rig_name,
-        "--log-dir", str(tmp_path / "logs"), name="up", env=env,
+        "--log-dir", str(tmp_path / "logs"), "--timeout-s", "120", name="up", env=env,
     )  # fmt: skip
-    found = wait_until(
-        lambda: re.search(r"router +(tcp/127\.0\.0\.1:\d+)", up.output()), 60.0, 0.05, "the router"
-    )
-    assert found is not None
-    with zenoh.open(loopback_config(connect=[found.group(1)])) as session:
-        rig = _Rig(session, rig_name)
-        up.wait_for_output("all alive", timeout_s=180)
-        t0 = time.monotonic()
-        wait_until(
-            lambda: (h := rig.since(rig.truths, time.monotonic() - 1.0))
-            and all(t.load_force_n >= HOLD_N - 0.01 for _, t in h)
-            and time.monotonic() - t0 > 1.0,
-            60.0,
-            0.1,
-            "the 2.74 N hold",
+    try:
+        found = wait_until(
+            lambda: re.search(r"router +(tcp/127\.0\.0\.1:\d+)", up.output()), 60.0, 0.05, "the router"
         )
-        yield up, rig
-        for sub in rig.subs:
-            sub.undeclare()
+        assert found is not None
+        router = found.group(1)
+        others: list[zenoh.Session] = []
+
+        def open_as(user: str) -> zenoh.Session:
+            others.append(zenoh.open(_session_config(up, router, user)))
+            return others[-1]
+
+        with zenoh.open(_session_config(up, router, "operator")) as session:
+            rig = _Rig(session, rig_name)
+            rig.open_as = open_as
+            try:
+                up.wait_for_output("all alive", timeout_s=180)
+                t0 = time.monotonic()
+                wait_until(
+                    lambda: (h := rig.since(rig.truths, time.monotonic() - 1.0))
+                    and all(t.load_force_n >= HOLD_N - 0.01 for _, t in h)
+                    and time.monotonic() - t0 > 1.0,
+                    120.0,
+                    0.1,
+                    "the 2.74 N hold",
+                )
+                # the loop closed before the fault: a valid estimate within the last second
+                # (at load average 28 one run had none at all: every frame wrench_skew_exceeded,
+                # wrench_timeout or mu_not_observed; a test of the loop's return means nothing then)
+                wait_until(
+                    lambda: any(e.valid for _, e in rig.since(rig.estimates, time.monotonic() - 1.0)),
+                    60.0,
+                    0.1,
+                    "valid estimates in the hold",
+                )
+                yield up, rig
+            finally:
+                for sub in rig.subs:
+                    sub.undeclare()
+                for other in others:
+                    other.close()
+    except BaseException:
+        with contextlib.suppress(AssertionError):  # the test failed: stop the rig, keep its error
+            up.stop(signal.SIGINT, timeout_s=60)
+        raise
     assert up.stop(signal.SIGINT, timeout_s=60) == 0, up.output()
 
 

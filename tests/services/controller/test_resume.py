@@ -113,7 +113,8 @@ def test_without_motor_state_the_controller_falls_back_to_its_start_up_grip(
     assert ctl.alive, ctl.output()
     first = commands.first()
     assert first is not None and first.grip_force_n == 1.5
-    ctl.wait_for_output("no motor/state within 300 ms", timeout_s=5.0)
+    # nothing on the bus at all: the wait is 5 x 300 ms from its start
+    ctl.wait_for_output("no motor/state, wrench or estimate within 1500 ms", timeout_s=5.0)
     assert ctl.stop(signal.SIGTERM, timeout_s=10.0) == 0, ctl.output()
 
 
@@ -161,8 +162,36 @@ def test_the_grip_resumed_from_is_within_the_force_limits() -> None:
     assert controller.core.grip_force_n == controller.settings.control.max_grip_force_n
 
 
-def test_only_the_first_motor_state_counts_and_an_estimate_first_ends_the_wait() -> None:
+def test_only_the_first_motor_state_counts_and_an_estimate_first_does_not_end_the_wait() -> None:
     controller = _run([_state(HELD_A), _state(0.0)])
     assert controller.core.grip_force_n == pytest.approx(HELD_N)
     controller = _run([_state(HELD_A)], estimate_first=True)
-    assert controller.resumed_from == "start-up grip"
+    assert controller.resumed_from == "motor/state"
+    assert controller.core.grip_force_n == pytest.approx(HELD_N)
+    assert controller.estimates_seen == 0  # the estimate of the wait was not acted on
+
+
+def _estimate(stamp_ns: int, reason: str = "registering_template") -> SlipEstimate:
+    return SlipEstimate(stamp_ns=stamp_ns, phi=0.2, gamma=0.8, alpha=0.0, contact_radius_m=0.005,
+                        eccentricity=(0.0, 0.0), displacement_m=0.0, tangential_force_n=1.0,
+                        normal_force_n=5.0, valid=False, reason=reason, frame_seq=0, wrench_skew_ns=0)
+
+
+def test_estimates_without_motor_state_are_acted_on_after_the_wait_and_a_gross_slip_at_once() -> None:
+    with InProcessBus(status_period_s=None) as bus:
+        controller = ControllerService(ControllerSettings(resume_wait_ms=500.0))
+        bus.add(controller)
+        feeder = bus.runtime("feeder")
+        feeder.publish(keys.SLIP, _estimate(bus.now_ns))
+        bus.run_for(0.4)
+        assert controller.resumed_from is None and controller.estimates_seen == 0
+        bus.run_for(0.2)  # past the wait: the start-up grip, then estimates count
+        feeder.publish(keys.SLIP, _estimate(bus.now_ns))
+        bus.run_for(0.01)
+        assert controller.resumed_from == "start-up grip" and controller.estimates_seen == 1
+    with InProcessBus(status_period_s=None) as bus:
+        controller = ControllerService(ControllerSettings(resume_wait_ms=500.0))
+        bus.add(controller)
+        bus.runtime("feeder").publish(keys.SLIP, _estimate(bus.now_ns, "gross_slip"))
+        bus.run_for(0.01)
+        assert controller.resumed_from == "start-up grip" and controller.estimates_seen == 1

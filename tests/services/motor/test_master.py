@@ -243,5 +243,5 @@ def test_cycle_periods_written_to_the_drive(drive: SimulatedEpos4,
     assert probe.sdo[obj.COMMUNICATION_CYCLE_PERIOD].raw == 20000
     assert probe.sdo[obj.INTERPOLATION_TIME_PERIOD][1].raw == 20
     assert probe.sdo[obj.INTERPOLATION_TIME_PERIOD][2].raw == -3
-    assert probe.sdo[obj.CONSUMER_HEARTBEAT_TIME][1].raw == (127 << 16) | 5000
+    assert probe.sdo[obj.CONSUMER_HEARTBEAT_TIME][1].raw == (127 << 16) | MasterConfig().watchdog_ms
     assert probe.sdo[obj.ABORT_CONNECTION_OPTION_CODE].raw == obj.AbortConnectionOption.QUICK_STOP
