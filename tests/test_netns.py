@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import os
 import shutil
@@ -44,6 +45,9 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+
+from common.access import ensure_credentials
+from tests.conftest import PYTHON, ProcessManager, ServiceProcess, wait_until
 
 ROUTER_PORT = 7447
 NET = "10.213"  # private (RFC 1918), only inside the namespaces of the test
@@ -329,23 +333,19 @@ def _seq_gaps(path: Path) -> dict[str, list[tuple[int, int, int, int]]]:
 @pytest.mark.slow
 @pytest.mark.skipif(_can_run_netns() is not None, reason=_can_run_netns() or "")
 def test_the_loop_holds_across_three_namespaces_with_tls_and_recovers_from_a_link_cut(
-    namespaces: Namespaces, processes: Any, tmp_path: Path, rig_name: str
+    namespaces: Namespaces, processes: ProcessManager, tmp_path: Path, rig_name: str
 ) -> None:
-    from tests.conftest import PYTHON, wait_until
-
     ns = namespaces
-    from common.access import ensure_credentials
-
     configs = _zenoh_configs(tmp_path, _certificates(tmp_path / "certs"))
     credentials = str(ensure_credentials(tmp_path / "zenoh-credentials").path)
     env = {"XDG_STATE_HOME": str(tmp_path / "state")}
-    started: dict[str, Any] = {}
+    started: dict[str, ServiceProcess] = {}
 
-    def run(where: str, name: str, *args: str) -> Any:
+    def run(where: str, name: str, *args: str) -> ServiceProcess:
         started[name] = processes.start(["ip", "netns", "exec", where, PYTHON, *args], name=name, env=env)
         return started[name]
 
-    def service(where: str, name: str, module: str, *args: str) -> Any:
+    def service(where: str, name: str, module: str, *args: str) -> ServiceProcess:
         router_addr = ADDR["r-d"] if where == ns.d else ADDR["r-c"]
         return run(where, name, "-m", module, "--rig", rig_name, "--mode", "client",
                    "--connect", f"tls/{router_addr}:{ROUTER_PORT}", "--zenoh-config", str(configs["client"]),
@@ -380,7 +380,7 @@ def test_the_loop_holds_across_three_namespaces_with_tls_and_recovers_from_a_lin
         cans = [run(ns.d, f"can-{port}", "-m", "can_remote", "-i", "virtual", "-c", "0",
                     "-H", "127.0.0.1", "-p", str(port)) for port in CAN_PORTS]
         for can, port in zip(cans, CAN_PORTS, strict=True):
-            wait_until(lambda c=can, p=port: listens(c.pid, p), 30, 0.05, f"the CAN bus on port {port}")
+            wait_until(functools.partial(listens, can.pid, port), 30, 0.05, f"the CAN bus on port {port}")
         channel = [f"ws://127.0.0.1:{port}/" for port in CAN_PORTS]
         service(ns.c, "recorder", "services.recorder", "-o", str(recording))
         service(ns.d, "sim", "services.sim", "--scenario", "demo", "--devices", "can", "--start-on-query",
