@@ -37,7 +37,9 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -69,7 +71,7 @@ def config_for(mode: str, *, listen: str | None = None, connect: str | None = No
 # ---------------------------------------------------------------------------- the two ends
 
 
-def _paced(rate_hz: float, count: int):
+def _paced(rate_hz: float, count: int) -> Iterator[int]:
     period_ns = round(1e9 / rate_hz)
     next_ns = time.monotonic_ns()
     for i in range(count):
@@ -160,7 +162,7 @@ def _start_router(manager: ProcessManager, endpoint: str) -> ServiceProcess:
 
 
 def measure(manager: ProcessManager, tmp: Path, mode: str, width: int, height: int, route: str = "peer",
-            count: int = COUNT, fps: float = FPS) -> dict[str, object]:
+            count: int = COUNT, fps: float = FPS) -> dict[str, Any]:
     """One run: the figures of ``mode`` at ``width`` x ``height`` on ``route`` (see the
     module docstring). The CPU is the publisher's and the subscriber's (and the router's)."""
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"

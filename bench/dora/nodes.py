@@ -26,6 +26,7 @@ import argparse
 import logging
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
@@ -45,7 +46,7 @@ POLL_EVERY = 10  # samples between two looks for ``done``
 POLL_TIMEOUT_S = 1e-5
 
 
-def _paced(rate_hz: float, count: int):
+def _paced(rate_hz: float, count: int) -> Iterator[int]:
     """Yield 0..count-1 on absolute deadlines of 1/rate_hz (a late one is not made up)."""
     period_ns = round(1e9 / rate_hz)
     next_ns = time.monotonic_ns()
