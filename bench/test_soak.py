@@ -32,6 +32,7 @@ import json
 import math
 import os
 import re
+import statistics
 import subprocess
 import tempfile
 import threading
@@ -171,6 +172,7 @@ def test_soak() -> None:
     start_s = 2.0
     scn = replace(scn, duration_s=start_s + SOAK_S,
                   load=_sine(2.0, 1.0, 7.0, start_s, start_s + SOAK_S))  # fmt: skip
+    commit = _git_head()  # at the start: the code that runs (the checkout may move on)
     samples: list[tuple[int, dict[str, float], float]] = []
     stop = threading.Event()
     with tempfile.TemporaryDirectory(prefix="slipgrip-soak-") as tmp:
@@ -232,8 +234,10 @@ def test_soak() -> None:
         print(f"load average (1 min) over the load: min {min(loads):.1f}, mean {sum(loads) / len(loads):.1f}, "
               f"max {max(loads):.1f} (2 cores, shared)")  # fmt: skip
     half_ns = (warm_ns + load_to_ns) // 2
+    window_ns = int(min(300.0, SOAK_S / 6) * 1e9)
     print("RSS MB (warm -> end of load, growth, target under 10 %; least-squares slope after warm "
-          "and over the second half: a plateau has a second-half slope near 0):")  # fmt: skip
+          "and over the second half: a plateau has a second-half slope near 0; peak; medians of "
+          "the first and the last 5 minutes after warm, their growth):")  # fmt: skip
     memory: dict[str, dict[str, float]] = {}
     for name in sorted(warm):
         if name in end:
@@ -246,11 +250,25 @@ def test_soak() -> None:
             slope = _slope_mb_per_h(points)
             slope2 = _slope_mb_per_h([p for p in points if p[0] >= half_ns])
             peak = max(v for _, v in points) if points else end[name]
+            # medians of the first and the last window after warm: a process whose RSS
+            # carries a transient backlog (the recorder's writer) swings by several MB
+            # from one sample to the next
+            first = statistics.median(
+                [v for t, v in points if t < warm_ns + window_ns] or [warm[name]]
+            )
+            last = statistics.median(
+                [v for t, v in points if t > load_to_ns - window_ns] or [end[name]]
+            )
+            median_growth = 100 * (last / first - 1)
             memory[name] = {"warm_mb": round(warm[name], 2), "end_mb": round(end[name], 2), "peak_mb": round(peak, 2),
                             "growth_pct": round(growth, 2), "slope_mb_per_h": round(slope, 2),
-                            "second_half_slope_mb_per_h": round(slope2, 2)}  # fmt: skip
+                            "second_half_slope_mb_per_h": round(slope2, 2),
+                            "median_first_mb": round(first, 2), "median_last_mb": round(last, 2),
+                            "median_growth_pct": round(median_growth, 2),
+                            "series_30s_mb": [round(v, 1) for t, v in points[:: max(1, round(30 / SAMPLE_S))]]}  # fmt: skip
             print(f"  {name:12s} {warm[name]:7.1f} -> {end[name]:7.1f}  {growth:+6.1f} %  "
-                  f"slope {slope:+6.1f} MB/h, second half {slope2:+6.1f} MB/h, peak {peak:7.1f}")  # fmt: skip
+                  f"slope {slope:+6.1f} MB/h, second half {slope2:+6.1f} MB/h, peak {peak:7.1f}; "
+                  f"medians {first:7.1f} -> {last:7.1f}  {median_growth:+6.1f} %")  # fmt: skip
     print(f"estimates dropped: {dropped} of {len(frames)} frames ({100 * dropped / max(len(frames), 1):.3f} %; "
           "target under 0.1 %)")  # fmt: skip
     print(
@@ -276,7 +294,7 @@ def test_soak() -> None:
             f"{k} {rec_warm[k]:g} -> {rec_end[k]:g}" for k in rec_end if k != "t_ns" and k in rec_warm))  # fmt: skip
     print(f"true phi max over the load: {max_phi:.3f}")
     results = {
-        "bench": "soak", "commit": _git_head(), "utc": datetime.utcnow().strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "bench": "soak", "commit": commit, "utc": datetime.utcnow().strftime("%Y-%m-%dT%H:%M:%SZ"),
         "load_s": SOAK_S, "wall_s": round(wall_s, 1), "warm_s": min(WARM_S, SOAK_S / 4),
         "load": "sine 2 +- 1 N, 7 s period", "targets": TARGETS,
         "loadavg_1min": {"min": min(loads), "mean": round(sum(loads) / len(loads), 2), "max": max(loads)}
