@@ -35,7 +35,8 @@ $(DORA_STAMP): $(STAMP)
 	$(DORA_VENV)/bin/python -m pip install -q -r $(DORA_VENV)/requirements.txt 'dora-rs==1.1.*' 'dora-rs-cli==1.1.*'
 	touch $(DORA_STAMP)
 
-bench: $(STAMP) $(DORA_STAMP)
+bench: $(STAMP)
+	$(MAKE) $(DORA_STAMP) || echo "bench: dora-rs could not be installed; the latency bench skips its peer"
 	$(BIN)/python -m pytest -q -s -m bench -p no:cacheprovider bench
 
 demo: $(STAMP)

@@ -101,8 +101,9 @@ class CpuSampler:
             st = _stat(pid)
             if st is None:
                 continue
-            if pid not in self._names:
-                self._names[pid] = _name(pid)
+            # named again at every sample: a child seen between its fork and its exec
+            # still has its parent's command line
+            self._names[pid] = _name(pid)
             cpu[pid] = st[1]
         with self._lock:
             self._times.append(now)
