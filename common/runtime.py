@@ -33,9 +33,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import ctypes
-import ctypes.util
-import faulthandler
 import gc
 import heapq
 import itertools
@@ -56,6 +53,7 @@ import zenoh
 from common import keys
 from common.errors import ConfigError, DeviceError, DeviceTimeoutError, MessageError
 from common.messages import MAX_FRAME_PIXELS, Frame, Message, Status, decode, encode
+from common.process import STACK_DUMP_SIGNAL, enable_stack_dumps, libc_malloc_trim
 from common.transport import zenoh_config_from_args
 from common.tuning import tuned, tuning_settings
 
@@ -747,29 +745,6 @@ def _service_name(service: object, name: str | None) -> str:
     return (cls[: -len("Service")] if cls.endswith("Service") and cls != "Service" else cls).lower()
 
 
-def libc_malloc_trim() -> Callable[[int], int] | None:
-    """The C library's ``malloc_trim(pad)`` (glibc), or None where there is none.
-    ``malloc_trim(0)`` returns the free pages of every malloc arena to the system."""
-    try:
-        trim = ctypes.CDLL(ctypes.util.find_library("c")).malloc_trim
-    except (OSError, AttributeError, TypeError):
-        return None
-    trim.argtypes = [ctypes.c_size_t]
-    trim.restype = ctypes.c_int
-    return trim
-
-
-STACK_DUMP_SIGNAL = signal.SIGUSR2
-
-
-def enable_stack_dumps() -> None:
-    """From now on ``kill -USR2 PID`` writes the Python stack of every thread to
-    stderr (a service's log), even when the interpreter is stuck: how a process
-    that does not stop is diagnosed (``slipgrip up`` and the tests send it before
-    they escalate). Safe to call more than once."""
-    faulthandler.register(STACK_DUMP_SIGNAL, all_threads=True)
-
-
 def run_service(service: Service, args: argparse.Namespace, name: str | None = None) -> int:
     """Run ``service`` in this process from the flags of ``add_common_args``; the exit code.
 
@@ -881,17 +856,10 @@ def query(
         time.sleep(min(0.05, max(deadline - time.monotonic(), 0)))
 
 
-def __getattr__(name: str) -> Any:
-    # InProcessBus lives in common.inprocess (it imports this module); expose it here
-    # too, as docs/INTERFACES.md names it with the runtime.
-    if name in ("InProcessBus", "InProcessRuntime"):
-        from common import inprocess
-
-        return getattr(inprocess, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
+# STACK_DUMP_SIGNAL, enable_stack_dumps and libc_malloc_trim live in common.process
+# (the router uses them too); they stay importable from here, where services find them.
 __all__ = [
+    "STACK_DUMP_SIGNAL",
     "Runtime",
     "Service",
     "Timer",

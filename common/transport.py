@@ -31,6 +31,7 @@ from common import access
 from common.children import StopRequest
 from common.errors import ConfigError
 from common.keys import DEFAULT_RIG, prefix
+from common.process import enable_stack_dumps, libc_malloc_trim
 
 log = logging.getLogger("common.transport")  # by name: also when run as __main__
 
@@ -211,11 +212,6 @@ def run_router(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         log.error("%s", err)
         return 2
-    from common.runtime import (  # common.runtime imports this module
-        enable_stack_dumps,
-        libc_malloc_trim,
-    )
-
     enable_stack_dumps()  # kill -USR2 (``slipgrip up`` before it escalates) dumps, not kills
     stop = StopRequest()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -11,7 +11,6 @@ from common import keys
 from common.errors import DeviceError, DeviceTimeoutError
 from common.inprocess import DEFAULT_START_NS, InProcessBus
 from common.messages import Status, Wrench
-from common.runtime import InProcessBus as ReExported
 from common.runtime import Runtime
 from tests.common.tiny_service import TinyService
 
@@ -41,10 +40,6 @@ class Producer:
 
     def close(self) -> None:
         pass
-
-
-def test_reexported_from_runtime() -> None:
-    assert ReExported is InProcessBus
 
 
 def test_tiny_service_runs_unchanged_on_the_bus() -> None:
