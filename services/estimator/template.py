@@ -25,7 +25,11 @@ Three parts, all without I/O except the store's two functions:
   (the small-load form above) each stayed within ``still_px`` (max - min, per
   axis). So a load that ramps from the first frame still gives a template while
   it is below the floor, its mean compensated. A frame that moved drops the
-  window's older frames until the rest are within ``still_px`` of it. If no such
+  window's older frames until the rest are within ``still_px`` of it. A window
+  that is unloaded and still but shorter than ``template_frames`` is registered
+  when the next frame ends it (loaded, or moved), if it holds ``MIN_FRAMES`` (10)
+  or more: a load applied 4 s into the run leaves a template of the 4 s before
+  it, not one averaged across the step. If no such
   window comes within ``wait_s`` of the first candidate (frame stamps), the
   least loaded still window seen is taken (the compensation's error grows with
   the load: about phi0 / 6 of delta0), or, when none was still, the newest
@@ -245,6 +249,11 @@ def _max_load_n(frames: tuple[Candidate, ...]) -> float:
     return max(math.hypot(*c.force_n) for c in frames if c.force_n is not None)
 
 
+#: the fewest frames a template is averaged from when the unloaded, still contact
+#: ends before ``template_frames`` (the paper's count)
+MIN_FRAMES = 10
+
+
 class Registrar:
     """Decides which candidate frames make the template (see the module docstring).
 
@@ -291,6 +300,9 @@ class Registrar:
             if len(self._recent) == self.frames:
                 return Registration(tuple(self._recent), self._source_of(tuple(self._recent)), "forced")
             return None
+        early = self._ends_an_unloaded_window(c)
+        if early is not None:
+            return early
         trimmed = False
         while self._window and spread_px([*self._window, c], self.rig) > self.still_px:
             self._window.pop(0)
@@ -309,6 +321,24 @@ class Registrar:
             if self._best is None or _max_load_n(window) < _max_load_n(self._best):
                 self._best = window
         return self._timed_out(c)
+
+    def _ends_an_unloaded_window(self, c: Candidate) -> Registration | None:
+        """The unloaded, still window so far when ``c`` ends it (loaded, or moved) and it
+        holds ``MIN_FRAMES`` or more: the template averages as many frames as the contact
+        gave, rather than wait for ``frames`` and then take loaded ones."""
+        window = self._window
+        if len(window) < min(MIN_FRAMES, self.frames) or not all(
+                w.force_n is not None and math.hypot(*w.force_n) <= self.max_load_n for w in window):
+            return None
+        assert c.force_n is not None
+        if math.hypot(*c.force_n) > self.max_load_n:
+            why = "loaded"
+        elif spread_px([*window, c], self.rig) > self.still_px:
+            why = "moved"
+        else:
+            return None
+        return Registration(tuple(window), REGISTERED,
+                            f"unloaded and still for {len(window)} frames, then the contact {why}")
 
     def _timed_out(self, c: Candidate) -> Registration | None:
         """After ``wait_s``: the least loaded still window, else the newest frames."""

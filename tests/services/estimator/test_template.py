@@ -91,6 +91,18 @@ def test_a_load_that_ramps_from_the_first_frame_registers_below_the_floor_and_st
     assert reg.mean_force_n[1] == pytest.approx(0.225 * 0.04 * 4.5)
 
 
+def test_an_unloaded_stretch_shorter_than_the_template_is_taken_when_the_load_comes():
+    # 100 frames asked for, 30 unloaded and still, then a load step (the demo's at 4 s,
+    # in short): the 30 make the template, not a window averaged across the step
+    reg = _offer_all(Registrar(100, 0.1, 0.1, 2.0, RIG), _candidates([0.0] * 30 + [1.37] * 120))
+    assert reg is not None and reg.source == tpl.REGISTERED
+    assert [c.seq for c in reg.frames] == list(range(30))
+    assert "then the contact loaded" in reg.reason
+    # fewer than MIN_FRAMES unloaded: nothing early, the wait and then a window under load
+    reg = _offer_all(Registrar(20, 0.1, 0.1, 1.0, RIG), _candidates([0.0] * 5 + [0.4] * 60))
+    assert reg is not None and reg.source == tpl.REGISTERED_UNDER_LOAD
+
+
 def test_a_moving_contact_waits_and_a_held_load_is_taken_after_the_wait():
     r = Registrar(5, 0.1, 0.1, 1.0, RIG)
     moving = _candidates([0.0] * 8, moved_px=[0.3 * k for k in range(8)])  # the finger slides along x
