@@ -145,10 +145,14 @@ class GripController:
             mu_measured = friction_estimate(tangential_force_n, phi, f_n)
             if mu_measured is not None and phi >= MIN_PHI_FOR_FRICTION:
                 self.mu_hat = self.friction.update(mu_measured, phi, phi_std)
-            elif self.friction.mu_hat is not None:
+            elif self.friction.mu_hat is not None and self._feedforward_governs(tangential_force_n):
                 # Too far below the target to invert (over-gripped, or no load): no
                 # measurement of mu, but the error still says which way to go. The
                 # normalised law's step on mu_hat lets an over-grip relax at any phi.
+                # Only where the feed-forward sets the grip: under the start-up grip's
+                # floor a low phi is the floor's doing and says nothing of mu_hat, which
+                # would otherwise grow every frame (nothing it moves answers) and let go
+                # of the object once the load grows past the floor.
                 beta = self.friction.beta
                 self.friction.scale(1.0 + beta * (s.phi_target - max(phi, 0.0)) / s.phi_target)
                 self.mu_hat = self.friction.mu_hat
@@ -178,15 +182,22 @@ class GripController:
         self._last_step_stamp_ns = stamp_ns
         return Decision(self.grip_force_n, self.current_a(), True, "gross_slip_reflex", self.mu_hat)
 
+    def _floor_n(self, load_n: float) -> float:
+        """The least grip at this load: the start-up grip holds an unloaded object; as
+        the load grows it hands over to the feed-forward, which may then grip less."""
+        handover = min(max((HANDOVER_LOAD_N - load_n) / (HANDOVER_LOAD_N - HANDOVER_START_N), 0.0), 1.0)
+        return max(self.initial_grip_force_n * handover, self.settings.min_grip_force_n)
+
+    def _feedforward_governs(self, load_n: float) -> bool:
+        """The feed-forward, not the floor, sets the grip at this load."""
+        mu = self.friction.mu_hat
+        return mu is not None and feedforward_grip_n(load_n, mu, self.settings.phi_target) > self._floor_n(load_n)
+
     def _feedforward_target_n(self, load_n: float) -> float | None:
         mu = self.friction.mu_hat
         if mu is None:
             return None
-        ff = feedforward_grip_n(load_n, mu, self.settings.phi_target)
-        # the start-up grip holds an unloaded object; as the load grows it hands over
-        # to the feed-forward, which may then grip less than at start-up
-        handover = min(max((HANDOVER_LOAD_N - load_n) / (HANDOVER_LOAD_N - HANDOVER_START_N), 0.0), 1.0)
-        return max(ff, self.initial_grip_force_n * handover, self.settings.min_grip_force_n)
+        return max(feedforward_grip_n(load_n, mu, self.settings.phi_target), self._floor_n(load_n))
 
     def on_load(self, tangential_force_n: float, stamp_ns: int) -> Decision | None:
         """The load at the force rate: the feed-forward step (None for the feedback laws,

@@ -89,3 +89,21 @@ def test_an_over_grip_relaxes_even_where_phi_cannot_be_inverted():
         c.on_load(1.37, t0 + i * 40 * MS + MS)
     assert c.friction.mu_hat > 0.14 * 2.5
     assert c.grip_force_n < 0.5 * start
+
+
+def test_a_low_phi_under_the_start_up_floor_does_not_inflate_mu_hat():
+    """0.1 N standing on the contact: the start-up grip's floor holds the grip, so a low
+    phi says nothing of mu; mu_hat stays, and the grip follows a load that then grows
+    with the mu it had (before, mu_hat grew 1.4 times a frame and the object slid)."""
+    c = GripController(ControlSettings(law="feedforward", gain=0.5), Transmission(), initial_grip_force_n=5.0,
+                       mu_prior=0.3, load_lead_s=0.0)
+    for i in range(1, 100):
+        t = i * 40 * MS
+        c.on_load(0.1, t)
+        c.on_estimate(0.02, True, t, 0.1, t + MS, normal_force_n=c.grip_force_n, phi_std=0.01)
+    assert c.friction.mu_hat == pytest.approx(0.3)
+    assert c.grip_force_n == pytest.approx(5.0 * (0.5 - 0.1) / 0.45)
+    t0 = 100 * 40 * MS
+    for i in range(500):  # a second of 1 N at the force rate
+        c.on_load(1.0, t0 + i * 2 * MS)
+    assert c.grip_force_n == pytest.approx(1.0 / (0.3 * 0.2), rel=1e-6)
