@@ -44,6 +44,10 @@ from common.physics import Finger
 #: a chi2 per frame above this says the model does not fit: phi_std counts the frames as one
 MISFIT_CHI2 = 4.0
 
+#: families whose best scores are closer than this (chi2; a likelihood ratio below e) are not
+#: told apart by the data
+FAMILY_GAP_CHI2 = 2.0
+
 #: substeps at most between two frames (HistoryEstimator._advance)
 MAX_SUBSTEPS = 24
 
@@ -261,8 +265,18 @@ class HistoryEstimator:
         self.score += chi
         self.weight += 1.0
         total = self.score + self._prior
-        family = int(np.argmin(total.min(axis=1)))
+        best = total.min(axis=1)
+        family = int(np.argmin(best))
         log_mu, curvature = _parabolic_min(self._log_mu, total[family])
+        # Where the data cannot tell the families apart (a still load: the grip's
+        # history leaves delta nearly the same either way, while the two read different
+        # mu from it), the estimate is the family's that reads the lower mu, the larger
+        # phi: the grip errs towards holding.
+        other = 1 - family
+        if best[other] - best[family] < FAMILY_GAP_CHI2:
+            log_mu_other, curvature_other = _parabolic_min(self._log_mu, total[other])
+            if log_mu_other < log_mu:
+                family, log_mu, curvature = other, log_mu_other, curvature_other
         mu_hat = math.exp(log_mu)
         self._mu_ref = mu_hat
         # the score is a chi2 sum: its curvature is 2 / sigma^2 in log mu

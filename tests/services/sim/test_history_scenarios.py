@@ -62,6 +62,25 @@ def test_a_load_from_the_first_frame_is_estimated(tmp_path) -> None:
     assert max(st.peak_phi for st in result.summary.steps) <= 0.2 + 0.05
 
 
+def test_a_residual_load_at_registration_and_a_grip_lowered_under_it(tmp_path) -> None:
+    """0.3 N on the contact from the first frame: the template is registered under it
+    and compensated, then the feed-forward law lowers the grip under the standing
+    load, where a memoryless contact and one with memory read different mu from the
+    same frames (scored alike): the estimate takes the lower mu, so the grip is
+    enough when the load then ramps (before, true phi reached 0.286 at mu 0.55)."""
+    scn = load_scenario("paper-fig9", _overrides(law="feedforward", mu=0.55, duration=14.0,
+                                                 load_profile="0:0.3,10:0.3,12:1.5"))
+    result = run(scn, tmp_path / "residual.mcap", lockstep=True, progress=False)
+    errors, _ = _errors(result.mcap)
+    assert len(errors) > 200
+    rms = math.sqrt(float(np.mean(errors**2)))
+    peak = max(st.peak_phi for st in result.summary.steps)
+    print(f"residual 0.3 N, mu 0.55: RMS {rms:.4f} over {len(errors)} valid estimates, peak phi {peak:.3f}")
+    assert rms <= 0.03
+    assert result.summary.gross_slip_events == 0
+    assert peak <= 0.2 + 0.05
+
+
 @pytest.mark.parametrize(("method", "bound"), [("history", 0.03), ("inversion", None)])
 def test_a_load_cycle_on_a_contact_with_memory(tmp_path, method: str, bound: float | None) -> None:
     """Up to 2 N, down to 0.8 N, up again, on the memory contact in closed loop: the
