@@ -20,6 +20,8 @@ from common.canbus import CanSettings, open_bus
 from common.errors import ConfigError, DeviceError
 from common.runtime import run_service
 from common.transport import add_common_args
+from services.force.simulated import SimulatedBoardConfig, SimulatedNetCanOem
+from services.motor.simulated import SimulatedDriveConfig, SimulatedEpos4
 from services.sim.rig import RigService, RigSimSettings
 from services.sim.scenario_config import add_override_args, load_scenario
 
@@ -65,9 +67,6 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.devices == "direct":
         return run_service(RigService(settings), args)
-    from services.force.simulated import SimulatedBoardConfig, SimulatedNetCanOem
-    from services.motor.simulated import SimulatedDriveConfig, SimulatedEpos4
-
     try:
         force_bus = open_bus(CanSettings(args.force_can_interface, args.force_can_channel))
         motor_bus = open_bus(CanSettings(args.motor_can_interface, args.motor_can_channel))

@@ -33,7 +33,11 @@ from common import keys
 from common.errors import ConfigError, MessageError, SlipgripError
 from common.messages import SlipEstimate, decode
 from common.physics import Finger
+from services.estimator.offline import build_parser as est_parser
+from services.estimator.offline import run_offline
 from services.recorder.mcapio import RecordingError, iter_messages
+from services.sim.scenario import run_lockstep
+from services.sim.scenario_config import load_scenario
 
 #: the calibration keeps to loads where the fit's curvature term stays small
 DEFAULT_MAX_LOAD_N = 0.5
@@ -114,9 +118,6 @@ def has_estimates(path: str | Path) -> bool:
 def run_sim_calibration(out_mcap: Path, rig_youngs_modulus_pa: float | None, grip_n: float = 15.0,
                         mu: float = 0.5, seed: int = 11) -> None:
     """Hold a steady grip on the simulated rig and ramp small loads; records to ``out_mcap``."""
-    from services.sim.scenario import run_lockstep
-    from services.sim.scenario_config import load_scenario
-
     overrides = argparse.Namespace(
         mu=mu, load_profile=f"0:0,1.5:0,5.5:{DEFAULT_MAX_LOAD_N * 0.8:g}", law=None, gain=None,
         duration=6.0, seed=seed, rig_youngs_modulus_pa=rig_youngs_modulus_pa,
@@ -176,9 +177,6 @@ def calibrate(args: argparse.Namespace) -> ComplianceFit:
             if not path.is_file():
                 raise ConfigError(f"{path}: no such file")
             if not has_estimates(path):
-                from services.estimator.offline import build_parser as est_parser
-                from services.estimator.offline import run_offline
-
                 est = Path(tmp) / "estimates.mcap"
                 run_offline(str(path), str(est), est_parser().parse_args([str(path), "-o", str(est)]),
                             progress=False)

@@ -40,6 +40,7 @@ from common.errors import SlipgripError
 from common.messages import Estop, MotorState, SimTruth, decode, encode
 from common.runtime import MSGPACK, query
 from services.launcher import ProcessGroup
+from services.sim.progress import Progress
 from services.sim.scenario_config import Scenario
 
 log = logging.getLogger(__name__)
@@ -167,8 +168,6 @@ def _wait(condition: Callable[[], bool], timeout_s: float, what: str, group: Pro
 
 def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tuple[int, float]:
     """Run ``scn`` with every process; returns (scenario start ns, wall seconds)."""
-    from services.sim.scenario import Progress
-
     wall0 = time.monotonic()
     log_dir = out_mcap.with_name(out_mcap.stem + "-logs")
     watch = _Watch()

@@ -205,10 +205,10 @@ class RigService:
         assert self.rt is not None
         force, torque = self._wrench
         sigma = self.settings.force_noise_n
-        noisy = tuple(float(f + self._rng.normal(0.0, sigma)) for f in force) if sigma > 0 else force
+        fx, fy, fz = (float(f + self._rng.normal(0.0, sigma)) for f in force) if sigma > 0 else force
         self.rt.publish(
             keys.WRENCH,
-            Wrench(stamp_ns=self.rt.now_ns(), force_n=noisy, torque_nm=torque, status=0, valid=True),  # type: ignore[arg-type]
+            Wrench(stamp_ns=self.rt.now_ns(), force_n=(fx, fy, fz), torque_nm=torque, status=0, valid=True),
         )
 
     def on_motor_state(self) -> None:

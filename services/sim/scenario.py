@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import sys
 import time
 from dataclasses import dataclass
@@ -29,6 +28,8 @@ from services.camera.service import CameraService
 from services.controller.service import ControllerService
 from services.estimator.service import EstimatorService, EstimatorSettings
 from services.recorder.recorder import Recorder, RecorderConfig
+from services.sim.progress import Progress
+from services.sim.realtime import run_realtime
 from services.sim.rig import RigService, RigSimSettings
 from services.sim.scenario_config import Scenario, add_override_args, load_scenario, scenario_names
 from services.sim.summary import RunSummary, format_summary, summarize
@@ -46,30 +47,6 @@ class RunResult:
     summary_json: Path
     summary: RunSummary
     wall_s: float
-
-
-class Progress:
-    """One updating line on a terminal; a line every few seconds into a log."""
-
-    def __init__(self, prefix: str, total_s: float, enabled: bool = True) -> None:
-        self.prefix, self.total_s, self.enabled = prefix, total_s, enabled
-        self.tty = sys.stderr.isatty()
-        self._last = -math.inf
-
-    def update(self, t_s: float, extra: str = "") -> None:
-        if not self.enabled:
-            return
-        now = time.monotonic()
-        if not self.tty and now - self._last < 5.0 and t_s < self.total_s:
-            return
-        self._last = now
-        end = "\r" if self.tty else "\n"
-        sys.stderr.write(f"{self.prefix} t = {t_s:6.1f} / {self.total_s:.1f} s  {extra}   {end}")
-        sys.stderr.flush()
-
-    def done(self) -> None:
-        if self.enabled and self.tty:
-            sys.stderr.write("\n")
 
 
 def _metadata(scn: Scenario, mode: str) -> dict[str, dict[str, str]]:
@@ -135,7 +112,7 @@ def run_lockstep(
 
 def finish(scn: Scenario, mcap: Path, start_ns: int, wall_s: float) -> RunResult:
     """Summary and figure of a finished run."""
-    from services.recorder.plot import collect, draw
+    from services.recorder.plot import collect, draw  # matplotlib: loaded only when a run is drawn
 
     summary = summarize(
         mcap, scenario=scn.name, law=scn.controller.control.law, mu=scn.model.mu,
@@ -156,8 +133,6 @@ def run(scn: Scenario, out_mcap: Path, *, lockstep: bool, progress: bool = True)
     if lockstep:
         start_ns, wall_s = run_lockstep(scn, out_mcap, progress=progress)
     else:
-        from services.sim.realtime import run_realtime
-
         start_ns, wall_s = run_realtime(scn, out_mcap, progress=progress)
     return finish(scn, out_mcap, start_ns, wall_s)
 

@@ -165,13 +165,14 @@ def load_scenario(name_or_file: str, overrides: argparse.Namespace | None = None
         max_rate_n_per_s=float(ctl_t.get("max_rate_n_per_s", defaults.max_rate_n_per_s)),
     )
     initial = float(rig_t.get("initial_grip_force_n", 5.0))
+    reflex = o.get("reflex_gain")
     controller = ControllerSettings(
         control=control,
         initial_grip_force_n=float(ctl_t.get("initial_grip_force_n", initial)),
         max_current_a=float(ctl_t.get("max_current_a", 1.5)),
         mu_prior=float(ctl_t.get("mu_prior", 0.3)),
         load_lead_ms=float(ctl_t.get("load_lead_ms", 0.0)),
-        reflex_gain=float(o.get("reflex_gain") if o.get("reflex_gain") is not None else ctl_t.get("reflex_gain", 0.5)),
+        reflex_gain=float(reflex if reflex is not None else ctl_t.get("reflex_gain", 0.5)),
     )
     est_finger = Finger(
         youngs_modulus_pa=float(o.get("estimator_youngs_modulus_pa") or est_t.get("youngs_modulus_pa", nominal.youngs_modulus_pa)),
@@ -188,8 +189,8 @@ def load_scenario(name_or_file: str, overrides: argparse.Namespace | None = None
         raise ConfigError(f"duration = {duration!r}: must be in (0, 3600] s")
     seed = o.get("seed")
     return Scenario(
-        name=path.stem,
-        description=str(doc.get("description", path.stem)),
+        name=Path(path.name).stem,
+        description=str(doc.get("description", Path(path.name).stem)),
         duration_s=duration,
         seed=int(seed if seed is not None else doc.get("seed", 0)),
         model=model,

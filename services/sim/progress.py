@@ -1,0 +1,31 @@
+"""The progress line of a scenario run, lockstep or real time."""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+
+class Progress:
+    """One updating line on a terminal; a line every few seconds into a log."""
+
+    def __init__(self, prefix: str, total_s: float, enabled: bool = True) -> None:
+        self.prefix, self.total_s, self.enabled = prefix, total_s, enabled
+        self.tty = sys.stderr.isatty()
+        self._last = -math.inf
+
+    def update(self, t_s: float, extra: str = "") -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if not self.tty and now - self._last < 5.0 and t_s < self.total_s:
+            return
+        self._last = now
+        end = "\r" if self.tty else "\n"
+        sys.stderr.write(f"{self.prefix} t = {t_s:6.1f} / {self.total_s:.1f} s  {extra}   {end}")
+        sys.stderr.flush()
+
+    def done(self) -> None:
+        if self.enabled and self.tty:
+            sys.stderr.write("\n")
