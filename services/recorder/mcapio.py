@@ -42,7 +42,9 @@ from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from common import keys
 from common.errors import SlipgripError
+from common.messages import encode
 
 log = logging.getLogger(__name__)
 
@@ -146,14 +148,9 @@ def message_type_for_key(full_key: str) -> type | None:
     Uses ``common.keys.message_type_for`` on the part after ``slipgrip/<rig>/``.
     """
     try:
-        from common import keys
-    except ImportError:  # no common/keys.py: record without schemas
+        return keys.message_type_for(full_key)
+    except ValueError:  # a bad key
         return None
-    try:
-        cls: type | None = keys.message_type_for(full_key)
-    except (ImportError, ValueError):  # common/messages.py not there yet, or a bad key
-        return None
-    return cls
 
 
 def schema_for_key(full_key: str) -> tuple[str, bytes] | None:
@@ -360,8 +357,6 @@ class RecordingWriter:
         publish time and sequence from its ``stamp_ns`` and ``seq``, log time
         ``log_time_ns`` (default: its ``stamp_ns``). Returns the payload written.
         Raises MessageError for an invalid message, RecordingError on a write error."""
-        from common.messages import encode
-
         payload = encode(msg)
         stamp_ns = int(msg.stamp_ns)
         self.write(key, payload, stamp_ns if log_time_ns is None else log_time_ns, stamp_ns,

@@ -96,7 +96,7 @@ def _mallinfo2() -> Callable[[], _MallInfo2] | None:
         return None  # not glibc, or glibc before 2.33
     fn.argtypes = []
     fn.restype = _MallInfo2
-    return fn  # type: ignore[no-any-return]
+    return fn
 
 
 _MALLINFO2 = _mallinfo2()

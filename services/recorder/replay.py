@@ -28,6 +28,9 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, TextIO
 
+from common import keys
+from common.runtime import run_service
+from common.transport import add_common_args
 from services.recorder.mcapio import (
     RecordedMessage,
     RecordingError,
@@ -412,8 +415,6 @@ def wait_for_services(rt: Any, services: list[str], timeout_s: float,
     here on the same link, so once the token is there nothing published is lost.
     The runtime has no liveliness query, so this one uses its session.
     """
-    from common import keys
-
     missing = list(services)
     deadline = time.monotonic() + timeout_s
     while missing and not stop.is_set() and time.monotonic() < deadline:
@@ -468,9 +469,6 @@ class _WaitingReplayService(ReplayService):
 
 def main(argv: list[str]) -> int:
     """Entry point of ``slipgrip replay``; returns the exit code (0 done, 1 failed, 2 bad flags)."""
-    from common.runtime import run_service
-    from common.transport import add_common_args
-
     parser = build_parser()
     parser.add_argument(
         "--wait-for", action="append", default=[], metavar="SERVICE",

@@ -18,7 +18,10 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from common import keys
 from common.errors import DeviceError
+from common.runtime import run_service
+from common.transport import add_common_args
 from services.recorder import foxglove_json
 from services.recorder.mcapio import key_filter
 
@@ -38,6 +41,8 @@ def overlay_contact(image: np.ndarray) -> tuple[np.ndarray, str]:
     try:
         import cv2
 
+        # late: importing common.vision compiles its numba kernels (about 2 s), paid only
+        # by a view that overlays a frame
         from common.errors import ContactImageError
         from common.vision import analyze_contact
     except ImportError:
@@ -105,8 +110,6 @@ class ViewService:
         # the contract's keys get their channels now, so a client that connects
         # finds them in its first advertisement (a channel made while a client is
         # connected can race that client's subscribe)
-        from common import keys
-
         relayed = key_filter(self.key_expr)
         for key in (keys.FRAME, keys.WRENCH, keys.SLIP, keys.GRIP, keys.CURRENT_CMD,
                     keys.MOTOR_STATE, keys.SIM_TRUTH, keys.ESTOP):
@@ -186,10 +189,6 @@ class ViewService:
 
 def main(argv: list[str]) -> int:
     """Entry point of ``slipgrip view``; returns the exit code."""
-    from common import keys
-    from common.runtime import run_service
-    from common.transport import add_common_args
-
     parser = argparse.ArgumentParser(
         prog="slipgrip view", description="Live Foxglove WebSocket server relaying the rig's keys."
     )
