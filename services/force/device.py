@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from typing import Any, TypeVar
 
 import can
 
@@ -24,6 +26,8 @@ from services.force import netcanoem as table
 from services.force import protocol
 from services.force.netcanoem import Command
 from services.force.protocol import Calibration, FirmwareVersion, ProtocolError
+
+T = TypeVar("T")
 
 log = logging.getLogger(__name__)
 
@@ -197,7 +201,7 @@ class NetCanOemSensor:
             replies.append(msg)
         return replies
 
-    def _decode(self, fn, *args):  # type: ignore[no-untyped-def]
+    def _decode(self, fn: Callable[..., T], *args: Any) -> T:
         try:
             return fn(*args)
         except ProtocolError:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import can
 import numpy as np
@@ -103,7 +104,7 @@ def encode_reply(base_id: int, command: Command, index: int, *values: object) ->
     return _frame(base_id, command.reply_opcodes[index], data)
 
 
-def decode_reply(command: Command, index: int, data: bytes) -> tuple[object, ...]:
+def decode_reply(command: Command, index: int, data: bytes) -> tuple[Any, ...]:
     """The values of reply number ``index`` of ``command``.
 
     Raises :class:`ProtocolError` when ``data`` has the wrong length.
@@ -127,10 +128,10 @@ def decode_sg(data_1: bytes, data_2: bytes) -> tuple[int, tuple[int, ...]]:
     second = decode_reply(table.READ_SG, 1, data_2)
     gauges = [0] * 6
     for i, value in zip(table.SG_ORDER_REPLY_1, first, strict=True):
-        gauges[i] = int(value)  # type: ignore[call-overload]
+        gauges[i] = int(value)
     for i, value in zip(table.SG_ORDER_REPLY_2, second, strict=True):
-        gauges[i] = int(value)  # type: ignore[call-overload]
-    return int(status), tuple(gauges)  # type: ignore[call-overload]
+        gauges[i] = int(value)
+    return int(status), tuple(gauges)
 
 
 def encode_sg(base_id: int, status: int, gauges: Sequence[int]) -> list[can.Message]:
@@ -150,7 +151,7 @@ def decode_matrix_row(data: Sequence[bytes]) -> tuple[float, ...]:
         raise ValueError(f"a matrix row comes in 3 replies, got {len(data)}")
     row: list[float] = []
     for index, payload in enumerate(data):
-        row.extend(float(v) for v in decode_reply(table.READ_MATRIX, index, payload))  # type: ignore[arg-type]
+        row.extend(float(v) for v in decode_reply(table.READ_MATRIX, index, payload))
     return tuple(row)
 
 
@@ -206,7 +207,7 @@ class FirmwareVersion:
 def decode_firmware(data: bytes) -> FirmwareVersion:
     """Firmware version from its 4-byte reply (major, minor, build big-endian)."""
     major, minor, build = decode_reply(table.READ_FIRMWARE, 0, data)
-    return FirmwareVersion(int(major), int(minor), int(build))  # type: ignore[call-overload]
+    return FirmwareVersion(int(major), int(minor), int(build))
 
 
 def encode_firmware(base_id: int, version: FirmwareVersion) -> can.Message:
@@ -217,18 +218,18 @@ def encode_firmware(base_id: int, version: FirmwareVersion) -> can.Message:
 
 def decode_calibration_echo(data: bytes) -> int:
     (index,) = decode_reply(table.SET_CALIBRATION, 0, data)
-    return int(index)  # type: ignore[call-overload]
+    return int(index)
 
 
 def decode_counts_per_unit(data: bytes) -> tuple[int, int]:
     """``(counts per force unit, counts per torque unit)``."""
     force, torque = decode_reply(table.READ_COUNTS_PER_UNIT, 0, data)
-    return int(force), int(torque)  # type: ignore[call-overload]
+    return int(force), int(torque)
 
 
 def decode_unit_codes(data: bytes) -> tuple[int, int]:
     """``(force unit code, torque unit code)``; ProtocolError for an unknown code."""
-    force, torque = (int(v) for v in decode_reply(table.READ_UNIT_CODES, 0, data))  # type: ignore[call-overload]
+    force, torque = (int(v) for v in decode_reply(table.READ_UNIT_CODES, 0, data))
     unit_scale(force, torque)  # validates
     return force, torque
 
