@@ -15,6 +15,7 @@ from common.transport import add_common_args
 from common.tuning import add_tuning_args
 from services.motor.master import Epos4Master, MasterConfig
 from services.motor.service import MotorService, MotorSettings
+from services.motor.simulated import SimulatedDriveConfig, SimulatedEpos4
 
 logger = logging.getLogger(__name__)
 
@@ -90,8 +91,6 @@ def main(argv: list[str] | None = None) -> int:
     drive = None
     try:
         if args.simulated_drive:
-            from services.motor.simulated import SimulatedDriveConfig, SimulatedEpos4
-
             sim_network = canopen.Network(open_bus(args))
             sim_network.connect()
             networks.append(sim_network)
