@@ -69,7 +69,7 @@ from common.history_estimation import SLIP_METHODS, HistoryEstimator, HistorySet
 from common.messages import Frame, SlipEstimate, Wrench, encode
 from common.prewarm import Prewarm, check_lead_ms
 from common.runtime import Runtime, Timer
-from common.vision import ContactMeasurement, Template, analyze_contact, load_image
+from common.vision import ContactMeasurement, Template, Threshold, analyze_contact, load_image
 from services.estimator import template as tpl
 from services.estimator.alignment import Aligned, Lookup, WrenchBuffer, WrenchSample
 from services.estimator.template import Candidate, RegisteredTemplate, Registrar, TemplateStoreError
@@ -217,7 +217,7 @@ class EstimatorService:
         self.settings = settings
         self._timeouts = timeouts
         vision = settings.rig.vision
-        self._threshold: int | str = "auto" if vision.threshold is None else vision.threshold
+        self._threshold: Threshold = "auto" if vision.threshold is None else vision.threshold
         self.buffer = WrenchBuffer(settings.wrench_buffer, int(settings.max_skew_ms * 1e6))
         self._wrench_latency_ns = int(settings.wrench_latency_ms * 1e6)
         self._extrapolate = settings.alignment == "extrapolate"
@@ -282,7 +282,7 @@ class EstimatorService:
     # ------------------------------------------------------------------ template
     def _make_template(self, images: list[np.ndarray]) -> Template:
         vision = self.settings.rig.vision
-        return Template.from_frames(images, threshold=self._threshold, method=vision.method)  # type: ignore[arg-type]
+        return Template.from_frames(images, threshold=self._threshold, method=vision.method)
 
     def _new_registrar(self, forced: bool = False) -> Registrar:
         s = self.settings
@@ -478,7 +478,7 @@ class EstimatorService:
     def on_wrench(self, msg: Wrench) -> None:
         if self._bad_stamp("wrench", msg.stamp_ns):
             return
-        sample = WrenchSample(msg.stamp_ns - self._wrench_latency_ns, msg.seq, tuple(msg.force_n), tuple(msg.torque_nm), msg.valid)  # type: ignore[arg-type]
+        sample = WrenchSample(msg.stamp_ns - self._wrench_latency_ns, msg.seq, msg.force_n, msg.torque_nm, msg.valid)
         self.buffer.add(sample)
         if sample.valid and (self._newest_wrench is None or sample.stamp_ns > self._newest_wrench.stamp_ns):
             self._newest_wrench = sample
@@ -620,7 +620,7 @@ class EstimatorService:
     def _measure(self, image: np.ndarray) -> ContactMeasurement:
         """The contact in one frame, with the rig's threshold and method."""
         method = self.settings.rig.vision.method
-        return analyze_contact(image, threshold=self._threshold, method=method)  # type: ignore[arg-type]
+        return analyze_contact(image, threshold=self._threshold, method=method)
 
     # ------------------------------------------------------------------ prewarm
     def prewarm(self) -> None:
