@@ -33,6 +33,7 @@ docs/security.md says what is protected and what is not.
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import os
 import secrets
@@ -43,7 +44,7 @@ from pathlib import Path
 from typing import Any
 
 from common.errors import ConfigError
-from common.keys import ROOT
+from common.keys import DEFAULT_RIG, ROOT
 from common.state import state_path
 
 CREDENTIALS_FILE = "zenoh-credentials"
@@ -240,10 +241,6 @@ def _main(argv: list[str] | None = None) -> int:
     """``python -m common.access [--rig RIG] [--credentials FILE]``: create the
     credentials file if missing (as ``slipgrip up`` does) and print its path, e.g.
     before ``docker compose up``."""
-    import argparse
-
-    from common.keys import DEFAULT_RIG
-
     parser = argparse.ArgumentParser(prog="python -m common.access", description=_main.__doc__)
     parser.add_argument("--rig", default=DEFAULT_RIG, help="rig name (default %(default)s)")
     parser.add_argument("--credentials", type=Path, default=None,
