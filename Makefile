@@ -16,7 +16,7 @@ venv: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/mypy common
+	$(BIN)/mypy common services
 
 test: lint
 	$(BIN)/python -m pytest -q
