@@ -6,7 +6,7 @@ and stamps the frame with the truth's ``stamp_ns`` (the instant the picture
 shows; the arrival time for an unstamped truth). A truth is pictured once: a
 tick with no newer truth than the last frame's is skipped (``FrameNotReady``,
 routine), so with a truth slower than ``fps`` the frame rate is the truth's.
-Following PHYSICS-NOTES
+Following docs/physics.md
 ("the simulator renders the paper's premise"): the dot is stuck to the plate
 while the contact sticks, and the contact disc is offset from it by the
 displacement delta along the load; after gross slip the whole finger, dot and

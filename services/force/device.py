@@ -272,7 +272,7 @@ class NetCanOemSensor:
         """Read the firmware version first, then the serial, set the calibration
         (echo checked), read the matrix, and, from firmware 3.7, the counts per
         unit and the unit codes. A board before 3.7 has neither command (ATI
-        manual 9610-05-1030-04, DEVICE-NOTES): it is not asked; 1,000,000 counts
+        manual 9610-05-1030-04, docs/devices.md): it is not asked; 1,000,000 counts
         per unit and ``units_if_unreported`` (force, torque unit codes: those of
         the calibration certificate; default N and N*m) are used. Each request
         waits ``timeout_s`` (default: the poll timeout, at least 0.2 s; start-up

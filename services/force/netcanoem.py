@@ -192,7 +192,7 @@ DIAGNOSTIC_ADC: dict[int, str] = {0: "mid_vsg", 2: "thermistor", 3: "power", 4: 
 
 #: The first firmware (major, minor) that implements each request opcode; an
 #: opcode absent here is in every firmware. ATI manual 9610-05-1030-04 (2019),
-#: section 8 (../../shared/DEVICE-NOTES.md): counts per unit and unit codes from
+#: section 8 (docs/devices.md): counts per unit and unit codes from
 #: 3.7, the diagnostic ADC from 3.8. An older board does not answer them.
 MIN_FIRMWARE: dict[int, tuple[int, int]] = {
     Opcode.READ_COUNTS_PER_UNIT: (3, 7),

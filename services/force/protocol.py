@@ -85,7 +85,7 @@ def decode_request_lenient(command: Command, data: bytes) -> tuple[tuple[int, ..
 
     The manual gives each request's data but does not say that a board refuses
     more; a public python-can driver for a real Mini45 sends the data-less
-    requests with one zero byte (DEVICE-NOTES), so the bytes past the layout are
+    requests with one zero byte (docs/devices.md), so the bytes past the layout are
     ignored and only counted. Fewer bytes than the layout needs (an axis missing)
     raise :class:`ProtocolError`.
     """

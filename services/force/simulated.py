@@ -12,7 +12,7 @@ The gauges it reports are ``offset + inverse(matrix) @ (wrench / SI per count)``
 plus Gaussian noise, rounded and saturated to signed 16 bits, so the driver's
 ``matrix @ (gauges - bias) / counts`` recovers the wrench within one count.
 
-It behaves as the ATI manual says a board does (../../shared/DEVICE-NOTES.md),
+It behaves as the ATI manual says a board does (docs/devices.md),
 and is at least as lenient as a real one:
 
 - it answers on the factory base ID 0x20 (IDs 0x200..0x20F) unless told otherwise;
