@@ -102,8 +102,10 @@ class CpuSampler:
             if st is None:
                 continue
             # named again at every sample: a child seen between its fork and its exec
-            # still has its parent's command line
-            self._names[pid] = _name(pid)
+            # still has its parent's command line (a process gone meanwhile keeps its name)
+            name = _name(pid)
+            if name != str(pid) or pid not in self._names:
+                self._names[pid] = name
             cpu[pid] = st[1]
         with self._lock:
             self._times.append(now)
