@@ -179,6 +179,31 @@ class DriveFeedback:
         return None
 
 
+def rated_torque_nm(raw: int, expected_nm: float) -> tuple[float, str]:
+    """0x6076 in Nm and the unit it was read in: the EPOS4 computes it from its motor
+    data (0x3001:01 nominal current x 0x3001:05 torque constant, ``expected_nm``), so
+    of uNm (maxon's reading) and mNm (CiA 402's) the one that agrees with them within
+    a factor of 3 is taken; a 1000-fold error in every current is not left to a
+    guess. 0 falls back to ``expected_nm``.
+
+    Raises:
+        DeviceError: neither unit agrees, or there is no rated torque at all.
+    """
+    if raw <= 0:
+        if expected_nm > 0:
+            return expected_nm, "0: nominal current x torque constant"
+        raise DeviceError("neither 0x6076 nor 0x3001:01 x 0x3001:05 gives a rated torque")
+    if not expected_nm > 0:
+        raise DeviceError(f"0x6076 = {raw} and no 0x3001:01 x 0x3001:05 to tell its unit "
+                          "(uNm or mNm) from")
+    unit, value = min((("uNm", raw * 1e-6), ("mNm", raw * 1e-3)),
+                      key=lambda u: abs(math.log(u[1] / expected_nm)))
+    if abs(math.log(value / expected_nm)) > math.log(3.0):
+        raise DeviceError(f"0x6076 = {raw} agrees with nominal current x torque constant "
+                          f"({expected_nm:.6f} Nm) neither in uNm nor in mNm")
+    return value, unit
+
+
 class Epos4Master:
     """The master of one EPOS4 on ``network`` (a connected ``canopen.Network``).
 
@@ -366,7 +391,7 @@ class Epos4Master:
         self.nominal_current_a = motor[obj.MOTOR_NOMINAL_CURRENT_SUB].raw / 1000.0
         limit_a = motor[obj.MOTOR_OUTPUT_CURRENT_LIMIT_SUB].raw / 1000.0
         drive_kt = motor[obj.MOTOR_TORQUE_CONSTANT_SUB].raw / 1e6
-        rated_unm = sdo[obj.MOTOR_RATED_TORQUE].raw
+        rated_raw = sdo[obj.MOTOR_RATED_TORQUE].raw
         kt = self.config.torque_constant_nm_per_a or drive_kt
         if kt <= 0:
             raise DeviceError("the drive's torque constant 0x3001:05 is 0; give "
@@ -375,11 +400,9 @@ class Epos4Master:
             logger.warning("torque constant %.6f Nm/A differs from the drive's 0x3001:05 "
                            "%.6f Nm/A; the current will scale by %.3f", kt, drive_kt,
                            drive_kt / kt)
-        rated_nm = rated_unm / 1e6
-        if rated_nm <= 0:
-            rated_nm = self.nominal_current_a * drive_kt
-        if rated_nm <= 0:
-            raise DeviceError("neither 0x6076 nor 0x3001:01 x 0x3001:05 gives a rated torque")
+        rated_nm, unit = rated_torque_nm(rated_raw, self.nominal_current_a * drive_kt)
+        logger.info("0x6076 motor rated torque %d read as %s (nominal current x torque "
+                    "constant %.6f Nm)", rated_raw, unit, self.nominal_current_a * drive_kt)
         self.rated_torque_nm = rated_nm
         self.torque_constant_nm_per_a = kt
         self.current_limit_a = min(self.config.max_current_a, limit_a) if limit_a > 0 \

@@ -14,9 +14,9 @@ rel8234) and CiA 402. Where a source was not at hand the assumption is marked
 - 0x30D1 Current actual values: 01 averaged [mA] INTEGER32, 02 actual [mA]
   INTEGER32 (0x30D1:01 seen mapped as 0x30D10120 in EPOS4 PDO set-ups).
 - 0x30D2:01 Torque actual value averaged [per mille of 0x6076] INTEGER16.
-- ASSUMPTION: 0x6076 Motor rated torque in uNm on the EPOS4 (CiA 402 says mNm;
-  the EPOS4 computes it as nominal current x torque constant, both in the units
-  above, hence uNm). The master reads it and only ever uses ratios of it.
+- 0x6076 Motor rated torque UNSIGNED32, uNm or mNm (CiA 402's): the master tells
+  which from 0x3001:01 x 0x3001:05 (master.rated_torque_nm); the simulator uses uNm
+  unless told otherwise.
 - 0x6007 Abort connection option code INTEGER16 (CiA 402): what the drive does
   when it loses its master. The EPOS4 Firmware Specification's error table
   names it as the reaction to its communication errors, 0x8130 CAN heartbeat
@@ -109,7 +109,7 @@ POSITION_ACTUAL_VALUE = 0x6064  # inc
 VELOCITY_ACTUAL_VALUE = 0x606C  # rpm (motor shaft)
 TARGET_TORQUE = 0x6071  # per mille of 0x6076
 MAX_TORQUE = 0x6072  # per mille of 0x6076
-MOTOR_RATED_TORQUE = 0x6076  # uNm (EPOS4, see module docstring)
+MOTOR_RATED_TORQUE = 0x6076  # uNm or mNm (see module docstring)
 TORQUE_ACTUAL_VALUE = 0x6077  # per mille of 0x6076
 SUPPORTED_DRIVE_MODES = 0x6502
 INTERPOLATION_TIME_PERIOD = 0x60C2  # 01 value, 02 index: period = value * 10^index s

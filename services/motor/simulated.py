@@ -86,8 +86,13 @@ class SimulatedDriveConfig:
     nominal_current_a: float = obj.DEFAULT_NOMINAL_CURRENT_MA / 1000.0
     output_current_limit_a: float = obj.DEFAULT_OUTPUT_CURRENT_LIMIT_MA / 1000.0
     torque_constant_nm_per_a: float = obj.DEFAULT_TORQUE_CONSTANT_UNM_PER_A / 1e6
+    #: the unit of 0x6076, Nm: 1e-6 (uNm) or 1e-3 (mNm, CiA 402's), for the master's
+    #: check of which one a drive uses
+    rated_torque_unit_nm: float = 1e-6
 
     def __post_init__(self) -> None:
+        if self.rated_torque_unit_nm not in (1e-6, 1e-3):
+            raise ValueError(f"rated_torque_unit_nm {self.rated_torque_unit_nm} must be 1e-6 or 1e-3")
         if not 1 <= self.node_id <= 127:
             raise ValueError(f"node_id {self.node_id} outside 1..127")
         if not 0 < self.current_time_constant_s <= 1.0:
@@ -177,7 +182,8 @@ class SimulatedEpos4:
         _od_var(od, obj.MOTOR_DATA, obj.MOTOR_OUTPUT_CURRENT_LIMIT_SUB).default = round(
             c.output_current_limit_a * 1000)
         _od_var(od, obj.MOTOR_DATA, obj.MOTOR_TORQUE_CONSTANT_SUB).default = kt_unm
-        _od_var(od, obj.MOTOR_RATED_TORQUE, 0).default = nominal_ma * kt_unm // 1000
+        _od_var(od, obj.MOTOR_RATED_TORQUE, 0).default = round(
+            nominal_ma * kt_unm * 1e-9 / c.rated_torque_unit_nm)
 
     # --- life cycle --------------------------------------------------------------------
     def start(self) -> None:
@@ -529,7 +535,7 @@ class SimulatedEpos4:
             permille = int(self._raw(obj.TARGET_TORQUE, 0))
             max_permille = int(self._raw(obj.MAX_TORQUE, 0))
             permille = max(-max_permille, min(max_permille, permille))
-            rated_unm = self._raw(obj.MOTOR_RATED_TORQUE, 0)
+            rated_unm = self._raw(obj.MOTOR_RATED_TORQUE, 0) * self.config.rated_torque_unit_nm * 1e6
             kt_unm = self._raw(obj.MOTOR_DATA, obj.MOTOR_TORQUE_CONSTANT_SUB) or 1
             limit_a = self._raw(obj.MOTOR_DATA, obj.MOTOR_OUTPUT_CURRENT_LIMIT_SUB) / 1000.0
             target_a = permille / 1000.0 * rated_unm / kt_unm

@@ -10,9 +10,9 @@ from collections.abc import Callable
 import canopen
 import pytest
 
-from common.errors import ConfigError, DeviceFaultError, DeviceTimeoutError
+from common.errors import ConfigError, DeviceError, DeviceFaultError, DeviceTimeoutError
 from services.motor import objects as obj
-from services.motor.master import Epos4Master, MasterConfig
+from services.motor.master import Epos4Master, MasterConfig, rated_torque_nm
 from services.motor.simulated import SimulatedDriveConfig, SimulatedEpos4
 from tests.conftest import wait_until
 from tests.services.motor.conftest import FrameLog
@@ -50,6 +50,34 @@ def test_motor_data_read_from_the_drive(master: Epos4Master, drive: SimulatedEpo
     assert master.torque_constant_nm_per_a == pytest.approx(drive.config.torque_constant_nm_per_a)
     assert master.rated_torque_nm == pytest.approx(
         drive.config.nominal_current_a * drive.config.torque_constant_nm_per_a, rel=1e-4)
+
+
+def test_a_drive_that_gives_0x6076_in_mnm_scales_the_same(
+        networks: Callable[[], canopen.Network], make_master: Callable[..., Epos4Master],
+        frame_log: FrameLog) -> None:
+    """CiA 402 gives 0x6076 in mNm, our reading of the EPOS4 uNm: the master tells the
+    two apart by the drive's own motor data, so 1 A is 1 A either way."""
+    sim = SimulatedEpos4(networks(), SimulatedDriveConfig(rated_torque_unit_nm=1e-3))
+    sim.start()
+    try:
+        master = make_master()
+        master.start()
+        rated_nm = sim.config.nominal_current_a * sim.config.torque_constant_nm_per_a
+        assert master.rated_torque_nm == pytest.approx(rated_nm, rel=0.01)  # mNm: rounded
+        master.set_current(1.0)
+        wait_until(lambda: abs(sim.target_current_a - 1.0) <= 0.01, 2.0, what="1 A at the drive")
+    finally:
+        sim.stop()
+
+
+def test_a_rated_torque_in_neither_unit_is_refused() -> None:
+    assert rated_torque_nm(96_000, 0.096) == (pytest.approx(0.096), "uNm")
+    assert rated_torque_nm(96, 0.096) == (pytest.approx(0.096), "mNm")
+    assert rated_torque_nm(0, 0.096) == (pytest.approx(0.096), "0: nominal current x torque constant")
+    with pytest.raises(DeviceError, match="neither in uNm nor in mNm"):
+        rated_torque_nm(9_600, 0.096)  # 10x off either way: another motor's data
+    with pytest.raises(DeviceError):
+        rated_torque_nm(0, 0.0)
 
 
 @pytest.mark.parametrize("current_a", [0.5, 1.0, -0.75, 1.9])
