@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import logging
 import os
 import shutil
@@ -52,7 +53,7 @@ from common.access import default_credentials_path, ensure_credentials
 from common.canbus import LoopbackCanServer
 from common.children import StopRequest, die_with_parent
 from common.errors import ConfigError, SlipgripError
-from common.messages import SimTruth, SlipEstimate, decode
+from common.messages import SimTruth, decode
 from common.runtime import STACK_DUMP_SIGNAL, enable_stack_dumps, query
 from common.transport import free_loopback_port, zenoh_config
 from services.supervision import RestartPolicy, RestartPolicyError, Supervisor
@@ -842,7 +843,6 @@ GRIP_SETTLED_TOLERANCE = 0.01
 GRIP_SETTLED_S = 0.3
 #: a grip below this (N) is an open gripper, not a settled grip
 GRIP_MIN_N = 0.5
-REGISTERING = ("registering_template", "re_registering_template")
 
 
 def _held_sim(plan: list[ComposeService]) -> ComposeService | None:
@@ -851,12 +851,10 @@ def _held_sim(plan: list[ComposeService]) -> ComposeService | None:
 
 
 class _RigWatch:
-    """sim/truth grips and estimator/slip reasons from the group's session (callbacks
-    only store)."""
+    """sim/truth grips from the group's session (the callback only stores)."""
 
     def __init__(self, session: zenoh.Session, rig: str) -> None:
         self.grips: list[tuple[float, float]] = []
-        self.reasons: list[str | None] = []
         self._lock = threading.Lock()
 
         def on_truth(sample: zenoh.Sample) -> None:
@@ -866,17 +864,7 @@ class _RigWatch:
                     self.grips.append((time.monotonic(), grip))
                     del self.grips[:-2000]
 
-        def on_slip(sample: zenoh.Sample) -> None:
-            with contextlib.suppress(Exception):
-                reason = decode(sample.payload.to_bytes(), SlipEstimate).reason
-                with self._lock:
-                    self.reasons.append(reason)
-                    del self.reasons[:-100]
-
-        self._subs = [
-            session.declare_subscriber(keys.full_key(rig, keys.SIM_TRUTH), on_truth),
-            session.declare_subscriber(keys.full_key(rig, keys.SLIP), on_slip),
-        ]
+        self._subs = [session.declare_subscriber(keys.full_key(rig, keys.SIM_TRUTH), on_truth)]
 
     def settled_grip_n(self) -> float | None:
         """The grip if it has stayed within 1 % of its mean for 0.3 s (and is closed)."""
@@ -891,14 +879,19 @@ class _RigWatch:
             return None
         return mean
 
-    def estimates(self) -> list[str | None]:
-        with self._lock:
-            return list(self.reasons)
-
     def close(self) -> None:
         for sub in self._subs:
             with contextlib.suppress(Exception):
                 sub.undeclare()
+
+
+#: how often ``_start_scenario`` asks estimator/stats whether the template is in, s
+TEMPLATE_POLL_S = 0.2
+
+
+def _template_in(group: ProcessGroup) -> bool:
+    stats = json.loads(query(group.session, keys.full_key(group.rig, "estimator/stats"), timeout_s=5.0))
+    return bool(stats["template"]["state"] == "registered")
 
 
 def _start_scenario(group: ProcessGroup, plan: list[ComposeService], timeout_s: float) -> None:
@@ -919,13 +912,18 @@ def _start_scenario(group: ProcessGroup, plan: list[ComposeService], timeout_s: 
                 time.sleep(POLL_S)
             print(f"  {'sim':<12} start-up grip settled at {grip:.2f} N", flush=True)
         if "estimator" in names:
-            query(group.session, keys.full_key(group.rig, "estimator/template"), timeout_s=5.0)
-            seen = len(watch.estimates())
-            while not any(r not in REGISTERING for r in watch.estimates()[seen:]):
+            reply = json.loads(query(group.session, keys.full_key(group.rig, "estimator/template"), timeout_s=5.0))
+            if reply.get("status") != "registering":
+                raise ServiceStartError(f"the estimator refused a new template before the load: {reply}")
+            # in when the estimator says so (estimator/stats): an estimate's reason is no
+            # sign of it (estimates of frames before the query are still in flight, and
+            # waiting_for_unloaded_contact is not registering_template either); the load
+            # started on either registered the template under it
+            while not _template_in(group):
                 if time.monotonic() > deadline:
-                    raise ServiceStartError(f"no estimate with a new template within {timeout_s} s; "
+                    raise ServiceStartError(f"no new template within {timeout_s} s; "
                                             f"see {group.log_path('estimator')}")
-                time.sleep(POLL_S)
+                time.sleep(TEMPLATE_POLL_S)
         query(group.session, keys.full_key(group.rig, "sim/start"), timeout_s=5.0)
         print(f"  {'sim':<12} scenario started (sim/start)", flush=True)
     finally:
