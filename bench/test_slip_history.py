@@ -87,7 +87,8 @@ def test_loads_from_the_first_frame(tmp_path: Path) -> None:
     rows = [HEADER]
     for method in METHODS:
         for mu in (0.3, 0.55, 0.8):
-            for profile in ("0:0,4:0.9,12:1.8,20:2.6", "0:0.3,10:0.3,12:1.5,30:1.5"):
+            # a ramp from the first frame; residual loads of 0.1, 0.3 and 0.5 N at registration
+            for profile in ("0:0,4:0.9,12:1.8,20:2.6", *(f"0:{r},10:{r},12:1.5,30:1.5" for r in (0.1, 0.3, 0.5))):
                 r = _run(tmp_path, "paper-fig9", law="feedforward", mu=mu, load_profile=profile, duration=30.0,
                          slip_method=method)
                 rows.append(_row(f"{method}, mu {mu}, load {profile}", r))
