@@ -9,6 +9,7 @@ stored.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable
 
 #: how far from the receiver's clock a stamp may be, s: hosts synchronised by NTP
@@ -48,6 +49,8 @@ class StampCheck:
     ``report`` (a runtime's ``report_error``: the status's last_error)."""
 
     REANCHOR_AFTER = 25
+    #: messages per stream over which the least lag (receive time - stamp) is kept
+    LAG_WINDOW = 500
 
     def __init__(self, max_skew_s: float = MAX_STAMP_SKEW_S) -> None:
         self.max_skew_s = max_skew_s
@@ -55,6 +58,18 @@ class StampCheck:
         self._reference_ns: dict[str, int] = {}
         self._off_run: dict[str, list[int]] = {}  # offsets of the messages rejected in a row
         self._reported_ns: int | None = None
+        self._lags: dict[str, deque[int]] = {}
+
+    @property
+    def lags_s(self) -> dict[str, dict[str, float]]:
+        """Per stream, receive time - stamp of the accepted messages, s: the least over
+        the last ``LAG_WINDOW`` and the last. With the sender's clock ours, the least is
+        the latency from stamp to here (positive, milliseconds); a negative one says the
+        sender's clock runs ahead of this one by at least as much, a large one behind
+        (two hosts without NTP or PTP). The stream's taken offset (``offsets_s``) is
+        already out of it."""
+        return {what: {"min_s": min(lags) * 1e-9, "last_s": lags[-1] * 1e-9}
+                for what, lags in self._lags.items() if lags}
 
     @property
     def offsets_s(self) -> dict[str, float]:
@@ -68,6 +83,7 @@ class StampCheck:
         problem = stamp_problem(offset, reference, self.max_skew_s)
         if problem is None:
             self._off_run.pop(what, None)
+            self._lags.setdefault(what, deque(maxlen=self.LAG_WINDOW)).append(reference - offset)
             return False
         run = self._off_run.setdefault(what, [])
         run.append(offset)

@@ -367,6 +367,7 @@ class EstimatorService:
                 "dropped_other_publisher": self.dropped_other_publisher,
                 "queue_dropped": getattr(self.rt, "dropped", 0),
                 "rejected_stamps": dict(self.stamps.rejected),
+                "stamp_lag_s": self.stamps.lags_s, "stamp_offset_s": self.stamps.offsets_s,
                 "template_store": self.template_store}
 
     def on_stats_query(self, payload: bytes | None) -> bytes:

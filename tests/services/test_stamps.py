@@ -42,6 +42,19 @@ def test_a_stream_that_keeps_another_clock_is_taken_after_a_run_of_it() -> None:
     assert not check.reject("wrench", T0, T0, said.append)  # each stream its own
 
 
+def test_the_lag_says_the_skew_a_receiver_sees() -> None:
+    """A sender 30 ms ahead with 2-5 ms of latency: the least lag is -28 ms, the skew
+    a user of two hosts reads in estimator/stats; a rejected message is not in it."""
+    check = StampCheck()
+    for i in range(100):
+        now = T0 + i * 40 * MS
+        assert not check.reject("frame", now + 30 * MS - (2 + i % 4) * MS, now, print)
+    assert check.reject("frame", T0 + HOUR, T0 + 100 * 40 * MS, print)
+    lag = check.lags_s["frame"]
+    assert abs(lag["min_s"] - (-0.028)) < 1e-9 and abs(lag["last_s"] - (-0.025)) < 1e-9
+    assert "wrench" not in check.lags_s
+
+
 def _wrench(stamp_ns: int, load_n: float) -> Wrench:
     return Wrench(stamp_ns=stamp_ns, force_n=(0.0, load_n, -GRIP_N), torque_nm=(0.0, 0.0, 0.0), status=0, valid=True)
 
