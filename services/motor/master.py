@@ -574,7 +574,7 @@ class Epos4Master:
                 return True
             with self._lock:
                 count = self._tpdo1_count
-            if not self._wait(lambda n=count: self._tpdo1_count > n, deadline):  # type: ignore[misc]
+            if not self._wait(lambda n=count: self._tpdo1_count > n, deadline):  # type: ignore[misc]  # mypy infers no lambda with a default (it binds this pass's count)
                 return predicate(self.feedback)
 
     def quick_stop(self) -> None:

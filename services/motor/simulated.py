@@ -56,6 +56,7 @@ import can
 import canopen
 from canopen.objectdictionary import ODVariable
 
+from common.canbus import add_can_args, open_bus
 from common.children import StopRequest
 from services.motor import objects as obj
 from services.motor.od import build_object_dictionary
@@ -766,26 +767,8 @@ class SimulatedEpos4:
 
 
 # --- standalone ------------------------------------------------------------------------
-def _add_can_args(parser: argparse.ArgumentParser) -> None:
-    try:
-        from common.canbus import add_can_args
-    except ImportError:
-        parser.add_argument("--can-interface", default="virtual")
-        parser.add_argument("--can-channel", default="slipgrip")
-        parser.add_argument("--can-bitrate", type=int, default=1_000_000)
-    else:
-        add_can_args(parser)
-
-
 def _open_network(args: argparse.Namespace) -> canopen.Network:
-    try:
-        from common.canbus import open_bus
-    except ImportError:
-        bus = can.Bus(interface=args.can_interface, channel=args.can_channel,
-                      bitrate=args.can_bitrate)
-    else:
-        bus = open_bus(args)
-    network = canopen.Network(bus)
+    network = canopen.Network(open_bus(args))
     network.connect()
     return network
 
@@ -794,7 +777,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run a simulated EPOS4 until SIGINT/SIGTERM; returns the exit code."""
     parser = argparse.ArgumentParser(prog="python -m services.motor.simulated",
                                      description="A simulated Maxon EPOS4 (CiA 402) on CAN.")
-    _add_can_args(parser)
+    add_can_args(parser)
     parser.add_argument("--node-id", type=int, default=1)
     parser.add_argument("--current-time-constant-ms", type=float, default=1.0)
     parser.add_argument("--counts-per-rev", type=int, default=4096)
