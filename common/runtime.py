@@ -128,10 +128,11 @@ class Runtime(ABC):
     def subscribe_latest(self, key: str, cls: type[M]) -> Callable[[], tuple[M, int] | None]:
         """Keep the newest ``cls`` on ``key``; returns ``latest()`` -> (message, receive
         ns) of the newest sample, or None before any (or while the newest is bad).
-        Nothing runs on the service thread per sample, and a sample is decoded only
-        when ``latest()`` is called on it: for a key faster than its reader needs (the
-        500 Hz truth a 25 fps camera renders). A bad payload is counted in ``rejected``
-        when it is read; one overwritten before it was read is never judged."""
+        Nothing runs on the service thread per sample: for a key faster than its reader
+        needs (the 500 Hz truth a 25 fps camera renders). Every sample is decoded where
+        it arrives (ZenohRuntime: on zenoh's thread), so every bad payload is counted in
+        ``rejected``, also one a newer sample replaces before ``latest()`` is called;
+        only the newest decoded message is kept."""
 
     @abstractmethod
     def subscribe_raw(self, key_expr: str, handler: Callable[[str, bytes, int], None]) -> None:
@@ -284,31 +285,29 @@ class _BaseRuntime(Runtime):
 
     def subscribe_latest(self, key: str, cls: type[M]) -> Callable[[], tuple[M, int] | None]:
         limit = max_payload_bytes(cls)
-        newest: list[tuple[str, bytes, int] | None] = [None]  # swapped whole: thread-safe
-        read: list[tuple[tuple[str, bytes, int], M | None]] = []  # the last one decoded
+        newest: list[tuple[M, int] | None] = [None]  # swapped whole: thread-safe
 
-        def store(full_key: str, payload: bytes, recv_ns: int) -> None:
-            self._count(self._in, self._label(full_key))
-            newest[0] = (full_key, payload, recv_ns)
+        def store(full_key: str, size: int, read: Callable[[], bytes], recv_ns: int) -> None:
+            label = self._label(full_key)
+            self._count(self._in, label)
+            msg = self._screen(label, cls, limit, size, read)  # a bad one counted here
+            newest[0] = None if msg is None else (msg, recv_ns)
 
         def latest() -> tuple[M, int] | None:
-            sample = newest[0]
-            if sample is None:
-                return None
-            if not read or read[0][0] is not sample:
-                full_key, payload, _ = sample
-                msg = self._screen(self._label(full_key), cls, limit, len(payload), lambda: payload)
-                read[:] = [(sample, msg)]
-            msg = read[0][1]
-            return None if msg is None else (msg, sample[2])
+            return newest[0]
 
         self._add_latest(keys.full_key(self.rig, key), store)
         return latest
 
-    def _add_latest(self, key_expr: str, store: Callable[[str, bytes, int], None]) -> None:
-        """Call ``store(full_key, payload, recv_ns)`` for every sample, from any thread;
-        by default as a subscription (a backend may call it where the sample arrives)."""
-        self._add_subscription(key_expr, store)
+    def _add_latest(self, key_expr: str, store: Callable[[str, int, Callable[[], bytes], int], None]) -> None:
+        """Call ``store(full_key, size, read, recv_ns)`` for every sample (``read()`` its
+        payload of ``size`` bytes), from any thread; by default as a subscription (a
+        backend may call it where the sample arrives)."""
+
+        def deliver(full_key: str, payload: bytes, recv_ns: int) -> None:
+            store(full_key, len(payload), lambda: payload, recv_ns)
+
+        self._add_subscription(key_expr, deliver)
 
     def subscribe_raw(self, key_expr: str, handler: Callable[[str, bytes, int], None]) -> None:
         def deliver(full_key: str, payload: bytes, recv_ns: int) -> None:
@@ -695,10 +694,12 @@ class ZenohRuntime(_BaseRuntime):
 
         self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
 
-    def _add_latest(self, key_expr: str, store: Callable[[str, bytes, int], None]) -> None:
-        # on zenoh's thread: no work queued, no wake-up of the service thread
+    def _add_latest(self, key_expr: str, store: Callable[[str, int, Callable[[], bytes], int], None]) -> None:
+        # decoded (or rejected) on zenoh's thread: no work queued, no wake-up of the
+        # service thread, and an oversized payload is not copied out of zenoh
         def on_sample(sample: zenoh.Sample) -> None:
-            store(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+            payload = sample.payload
+            store(str(sample.key_expr), len(payload), payload.to_bytes, time.time_ns())
 
         self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
 
