@@ -99,11 +99,17 @@ def test_offline_estimate_reproduces_the_live_one(realtime_run, tmp_path):
 
 def test_offline_estimate_by_the_recorders_times_differs_only_in_timeouts(realtime_run, tmp_path):
     """The recorder's receive times stand in for the estimator's: a frame may time
-    out in one and not the other (a stall of one process), nothing else differs."""
+    out in one and not the other (a stall of one process), nothing else differs up to
+    the first such frame. After it the history estimator (--slip-method history) has
+    been fed one frame more in one run than in the other, so its state, and every
+    later estimate's figures, may differ: only the frames answered must still match."""
     live, offline = _offline(realtime_run, tmp_path / "est.mcap", "--timeouts", "recorded")
+    diverged = False
     for la, lb in _differences(live, offline):
         assert la["frame_seq"] == lb["frame_seq"]
-        assert "wrench_timeout" in (la["reason"], lb["reason"]), (la, lb)
+        if not diverged:
+            assert "wrench_timeout" in (la["reason"], lb["reason"]), (la, lb)
+            diverged = True
 
 
 def test_the_template_is_averaged_over_enough_frames_for_the_plateau_bias():
