@@ -35,7 +35,7 @@ import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from types import TracebackType
-from typing import IO, Any
+from typing import IO, Any, Self
 
 import can
 from can.interfaces.udp_multicast.bus import (
@@ -417,7 +417,46 @@ def free_loopback_udp_port() -> int:
         return int(sock.getsockname()[1])
 
 
-class LoopbackCanBus:
+class _SharedBus:
+    """What :class:`LoopbackCanBus` and :class:`LoopbackCanServer` offer alike: the
+    flags and settings to join a bus by its ``interface`` and ``channel``, and a
+    context manager around ``start`` and ``stop``."""
+
+    interface: str
+
+    @property
+    def channel(self) -> str:
+        raise NotImplementedError
+
+    @property
+    def settings(self) -> CanSettings:
+        """:class:`CanSettings` for :func:`open_bus`."""
+        return CanSettings(interface=self.interface, channel=self.channel)
+
+    @property
+    def args(self) -> list[str]:
+        """The flags a service takes to join this bus."""
+        return ["--can-interface", self.interface, "--can-channel", self.channel]
+
+    def start(self) -> Self:
+        raise NotImplementedError
+
+    def stop(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self.start()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop()
+
+
+class LoopbackCanBus(_SharedBus):
     """A CAN bus for separate processes of this host, with no process behind it:
     :class:`LoopbackUdpBus` on ``LOOPBACK_UDP_GROUP`` and a free port.
 
@@ -448,16 +487,6 @@ class LoopbackCanBus:
         return f"{self.group}:{self.port}"
 
     @property
-    def settings(self) -> CanSettings:
-        """:class:`CanSettings` for :func:`open_bus`."""
-        return CanSettings(interface=self.interface, channel=self.channel)
-
-    @property
-    def args(self) -> list[str]:
-        """The flags a service takes to join this bus."""
-        return ["--can-interface", self.interface, "--can-channel", self.channel]
-
-    @property
     def is_running(self) -> bool:
         return self.port is not None
 
@@ -473,16 +502,6 @@ class LoopbackCanBus:
         """Forget the port (idempotent)."""
         self.port = None
 
-    def __enter__(self) -> LoopbackCanBus:
-        return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.stop()
 
 
 def _is_can_remote_server(port: int) -> bool:
@@ -500,7 +519,7 @@ def _is_can_remote_server(port: int) -> bool:
         conn.close()
 
 
-class LoopbackCanServer:
+class LoopbackCanServer(_SharedBus):
     """A python-can-remote server on 127.0.0.1: a CAN bus for separate processes.
 
     Runs ``python -m can_remote -i virtual -c 0 -H 127.0.0.1 -p PORT`` as a
@@ -543,16 +562,6 @@ class LoopbackCanServer:
         if self.port is None:
             raise RuntimeError("LoopbackCanServer is not running; call start() first")
         return f"ws://127.0.0.1:{self.port}/"
-
-    @property
-    def settings(self) -> CanSettings:
-        """:class:`CanSettings` for :func:`open_bus`."""
-        return CanSettings(interface=self.interface, channel=self.channel)
-
-    @property
-    def args(self) -> list[str]:
-        """The flags a service takes to join this bus."""
-        return ["--can-interface", self.interface, "--can-channel", self.channel]
 
     @property
     def is_running(self) -> bool:
@@ -655,13 +664,3 @@ class LoopbackCanServer:
             self._log_file = None
         self.port = None
 
-    def __enter__(self) -> LoopbackCanServer:
-        return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.stop()
