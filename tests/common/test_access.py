@@ -246,7 +246,8 @@ def test_the_controllers_commands_move_the_motor_and_the_operators_estop_stops_i
         operator.put(rig.key(keys.ESTOP), encode(Estop(stamp_ns=time.time_ns(), reason="operator's test stop")))
         wait_until(lambda: states and not states[-1].enabled, 10.0, what="the drive disabled by the estop")
     assert "ESTOP (operator's test stop)" in rig.motor.output()
-    assert rig.drive.actual_current_a == 0.0
+    # the drive's current loop (1 ms) runs out the last fraction after the state changed
+    wait_until(lambda: abs(rig.drive.actual_current_a) < 1e-3, 2.0, what="0 A on the drive")
 
 
 def test_slipgrip_up_makes_the_credentials_and_its_router_refuses_strangers(

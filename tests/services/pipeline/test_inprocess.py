@@ -22,7 +22,8 @@ def run_inprocess(frames: list[Frame], wrenches: list[Wrench], until_ns: int):
     out_cmd: list[CurrentCommand] = []
     with InProcessBus(start_ns=min(frames[0].stamp_ns, wrenches[0].stamp_ns) - 1_000_000) as bus:
         bus.add(EstimatorService(EstimatorSettings()))
-        bus.add(ControllerService(ControllerSettings()))
+        # no drive on this bus to resume from: no wait for motor/state
+        bus.add(ControllerService(ControllerSettings(resume_wait_ms=0.0)))
         probe = bus.runtime("probe")
         probe.subscribe(keys.SLIP, SlipEstimate, out_slip.append)
         probe.subscribe(keys.CURRENT_CMD, CurrentCommand, out_cmd.append)

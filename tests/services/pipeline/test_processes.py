@@ -190,8 +190,10 @@ def run_pipeline(tmp: Path, alignment: str) -> PipelineRun:
         try:
             est = manager.python(*service_args("services.estimator", rig, endpoint, "--alignment", alignment,
                                                 "--max-wait-ms", str(MAX_WAIT_MS)), name="estimator")
+            # no drive on this bus to resume from: no wait for motor/state
             ctl = manager.python(*service_args("services.controller", rig, endpoint,
-                                                "--stale-after-ms", str(STALE_AFTER_MS)), name="controller")
+                                                "--stale-after-ms", str(STALE_AFTER_MS), "--resume-wait-ms", "0"),
+                                 name="controller")
             watcher.wait(["estimator", "controller"], [est, ctl])
             pub = manager.python(*service_args("tests.services.pipeline.wrench_publisher", rig, endpoint,
                                                "--rate-hz", str(RATE_HZ)), name="wrench")
@@ -300,7 +302,7 @@ def run_inprocess_raw(inputs: list[tuple[int, str, bytes]], until_ns: int,
     out: dict[str, list[bytes]] = {keys.SLIP: [], keys.CURRENT_CMD: []}
     with InProcessBus(start_ns=inputs[0][0] - 1_000_000) as bus:
         bus.add(EstimatorService(EstimatorSettings(max_wait_ms=MAX_WAIT_MS)), rig=rig)
-        bus.add(ControllerService(ControllerSettings(stale_after_ms=STALE_AFTER_MS)), rig=rig)
+        bus.add(ControllerService(ControllerSettings(stale_after_ms=STALE_AFTER_MS, resume_wait_ms=0.0)), rig=rig)
         probe = bus.runtime("probe", rig)
         for key in out:
             probe.subscribe_raw(keys.full_key(rig, key), lambda k, p, t, key=key: out[key].append(p))
