@@ -37,7 +37,6 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +45,7 @@ import pytest
 import zenoh
 
 from bench import results
+from bench.pacing import paced
 from bench.proc_cpu import CpuSampler
 from common.transport import free_loopback_port, zenoh_config
 from tests.conftest import ProcessManager, ServiceProcess, wait_until
@@ -71,18 +71,6 @@ def config_for(mode: str, *, listen: str | None = None, connect: str | None = No
 # ---------------------------------------------------------------------------- the two ends
 
 
-def _paced(rate_hz: float, count: int) -> Iterator[int]:
-    period_ns = round(1e9 / rate_hz)
-    next_ns = time.monotonic_ns()
-    for i in range(count):
-        yield i
-        next_ns += period_ns
-        delay_ns = next_ns - time.monotonic_ns()
-        if delay_ns > 0:
-            time.sleep(delay_ns / 1e9)
-        else:
-            next_ns = time.monotonic_ns()
-
 
 def publish(args: argparse.Namespace) -> None:
     size = args.width * args.height
@@ -94,7 +82,7 @@ def publish(args: argparse.Namespace) -> None:
             time.sleep(0.01)
         provider = zenoh.shm.ShmProvider.default_backend(POOL_FRAMES * size) if args.mode == "shm" else None
         policy = zenoh.shm.BlockOn(zenoh.shm.GarbageCollect())
-        for i in _paced(args.fps, args.count):
+        for i in paced(args.fps, args.count):
             header = HEADER.pack(time.time_ns(), i)
             if provider is not None:
                 buf = provider.alloc(size, policy=policy)

@@ -71,6 +71,7 @@ import zenoh
 
 from bench import results
 from bench.dora.dataflow import dora_cli, dora_env, write_dataflow
+from bench.pacing import paced
 from bench.proc_cpu import CpuSampler
 from common import keys
 from common.messages import CurrentCommand, Frame, SlipEstimate, decode, encode
@@ -114,19 +115,6 @@ SOURCE_FLAGS = {"default": [], "tuned": ["--rt-priority", "10", *OTHER_PIN]}
 # ---------------------------------------------------------------------------- publishers
 
 
-def _paced(rate_hz: float, count: int):
-    """Yield 0..count-1 on absolute deadlines of 1/rate_hz (a late one is not made up)."""
-    period_ns = round(1e9 / rate_hz)
-    next_ns = time.monotonic_ns()
-    for i in range(count):
-        yield i
-        next_ns += period_ns
-        delay_ns = next_ns - time.monotonic_ns()
-        if delay_ns > 0:
-            time.sleep(delay_ns / 1e9)
-        else:
-            next_ns = time.monotonic_ns()
-
 
 def _wait_matched(pub: zenoh.Publisher, timeout_s: float = 10.0) -> None:
     """Wait until a subscriber is known to match ``pub`` (so no first message is lost)."""
@@ -141,7 +129,7 @@ def publish_frames(args: argparse.Namespace) -> None:
     with zenoh.open(zenoh_config_from_args(args)) as session:
         pub = session.declare_publisher(keys.full_key(args.rig, keys.FRAME), encoding="application/msgpack")
         _wait_matched(pub)
-        for i in _paced(args.fps, args.count):
+        for i in paced(args.fps, args.count):
             image = neutral[i] if i < len(neutral) else loaded
             pub.put(encode(Frame.from_image(image, time.time_ns(), seq=i)))  # stamped at publication
         pub.undeclare()
@@ -152,7 +140,7 @@ def publish_bare(args: argparse.Namespace) -> None:
     with zenoh.open(zenoh_config_from_args(args)) as session:
         pub = session.declare_publisher(keys.full_key(args.rig, "bench/bare"), encoding="application/msgpack")
         _wait_matched(pub)
-        for i in _paced(args.fps, args.count):
+        for i in paced(args.fps, args.count):
             struct.pack_into("<qq", payload, 0, time.time_ns(), i)
             pub.put(bytes(payload))
         pub.undeclare()

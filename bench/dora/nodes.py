@@ -26,7 +26,6 @@ import argparse
 import logging
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
@@ -36,6 +35,7 @@ import pyarrow as pa  # noqa: E402
 from dora import Node  # noqa: E402
 
 from bench.dora.runtime import DoraRuntime, as_array, frame_metadata  # noqa: E402
+from bench.pacing import paced  # noqa: E402
 from common import keys  # noqa: E402
 from common.messages import Wrench, encode  # noqa: E402
 from tests.services.pipeline import case  # noqa: E402
@@ -45,19 +45,6 @@ WRENCH_GRACE_S = 0.3  # the wrench runs on after the last frame: its stamp is wa
 POLL_EVERY = 10  # samples between two looks for ``done``
 POLL_TIMEOUT_S = 1e-5
 
-
-def _paced(rate_hz: float, count: int) -> Iterator[int]:
-    """Yield 0..count-1 on absolute deadlines of 1/rate_hz (a late one is not made up)."""
-    period_ns = round(1e9 / rate_hz)
-    next_ns = time.monotonic_ns()
-    for i in range(count):
-        yield i
-        next_ns += period_ns
-        delay_ns = next_ns - time.monotonic_ns()
-        if delay_ns > 0:
-            time.sleep(delay_ns / 1e9)
-        else:
-            next_ns = time.monotonic_ns()
 
 
 def camera(args: argparse.Namespace) -> None:
@@ -72,7 +59,7 @@ def camera(args: argparse.Namespace) -> None:
         if event["type"] == "INPUT":
             ready.add(event["id"])
     height, width = loaded.shape
-    for i in _paced(args.fps, args.count):
+    for i in paced(args.fps, args.count):
         image = neutral[i] if i < len(neutral) else loaded
         stamp_ns = time.time_ns()  # stamped at publication, as the zenoh chain's frames
         node.send_output("frame", pa.array(image.ravel()), frame_metadata(i, stamp_ns, width, height))
