@@ -41,8 +41,9 @@ def test_start_brings_the_drive_to_operation_enabled_in_cst(
             sequence.append(controlword)
     assert sequence[:4] == [obj.CW_DISABLE_VOLTAGE, obj.CW_SHUTDOWN, obj.CW_SWITCH_ON,
                             obj.CW_ENABLE_OPERATION]
-    # SYNC at the configured rate follows every RPDO.
-    assert frame_log.frames(0x080)
+    # SYNC at the configured rate follows every RPDO (the passive log's own
+    # notifier thread may see it a moment later).
+    wait_until(lambda: frame_log.frames(0x080), 2.0, what="a SYNC on the bus")
 
 
 def test_motor_data_read_from_the_drive(master: Epos4Master, drive: SimulatedEpos4) -> None:
@@ -157,7 +158,9 @@ def test_close_leaves_zero_amps_and_disabled(master: Epos4Master, drive: Simulat
     assert drive.state == obj.State.SWITCH_ON_DISABLED
     assert drive.target_current_a == 0.0
     assert abs(drive.actual_current_a) < 1e-3
-    assert _rpdo1(frame_log)[-1] == (obj.CW_DISABLE_VOLTAGE, 0)
+    wait_until(lambda: _rpdo1(frame_log)[-1] == (obj.CW_DISABLE_VOLTAGE, 0), 2.0,
+               what="the last RPDO1 disabling the drive")
+    time.sleep(0.05)  # the passive log catches up with anything already sent
     count = len(frame_log.frames(0x080))
     time.sleep(0.05)  # a few periods: no more SYNC after close
     assert len(frame_log.frames(0x080)) == count

@@ -35,9 +35,11 @@ def test_a_new_master_takes_over_an_enabled_drive_at_its_current(
     # no NMT command went out (a CiA 402 drive may treat one as a lost master)
     assert [bytes(m.data) for m in frame_log.frames(0x000)
             if m.data[0] != 0x01] == []  # only "start remote node"
-    # every target torque the new master sent is the old one
+    # every target torque the new master sent is the old one (the first RPDO1
+    # goes out on the master's cycle thread and reaches the passive log a moment
+    # after start() returns)
+    wait_until(lambda: frame_log.frames(0x201), 2.0, what="the new master's first RPDO1")
     rpdo1 = frame_log.frames(0x201)
-    assert rpdo1
     assert {int.from_bytes(bytes(m.data[2:4]), "little", signed=True) for m in rpdo1} == {
         second.permille_for(0.8)}
     second.set_current(0.2)
