@@ -77,9 +77,9 @@ def _sine(
     mean_n: float, amplitude_n: float, period_s: float, start_s: float, end_s: float
 ) -> LoadProfile:
     """scenario_config.sine_profile's load (a 0.5 s rise to the mean, then the sine) at
-    20 points a period instead of 40: the profile goes to the sim as one command-line
-    argument, and 30 minutes at 40 a period (175 kB) pass Linux's 128 kB bound of one
-    argument (E2BIG). A chord of 1/20 period is within 1.2 % of the amplitude."""
+    20 points a period instead of 40 (a chord of 1/20 period is within 1.2 % of the
+    amplitude): kept so that runs compare; the profile no longer has to fit one
+    command-line argument (the runner passes a long one as ``@FILE``)."""
     rise_s = 0.5
     points = [(0.0, 0.0), (start_s, 0.0), (start_s + rise_s, mean_n)]
     t0 = start_s + rise_s

@@ -62,11 +62,22 @@ LOOPBACK_WRENCH_LATENCY_MS = 1.3
 TEMPLATE_FRAMES = 200
 
 
-def _rig_args(scn: Scenario) -> list[str]:
+#: a load profile longer than this goes to the sim as a file (``--load-profile @FILE``):
+#: Linux takes at most 128 kB in one command-line argument
+INLINE_PROFILE_CHARS = 4096
+
+
+def _rig_args(scn: Scenario, run_dir: Path) -> list[str]:
+    profile = scn.load.text()
+    if len(profile) > INLINE_PROFILE_CHARS:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        path = run_dir / "load-profile.txt"
+        path.write_text(profile.replace(",", "\n") + "\n")
+        profile = f"@{path}"
     args = [
         "--scenario", scn.source or scn.name,
         "--mu", repr(scn.model.mu),
-        "--load-profile", scn.load.text(),
+        "--load-profile", profile,
         "--seed", str(scn.seed),
         "--duration", repr(scn.duration_s),
         "--rig-youngs-modulus-pa", repr(scn.model.finger.youngs_modulus_pa),
@@ -178,7 +189,7 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
         group.start_router()
         force_bus, motor_bus = LoopbackCanBus().start(), LoopbackCanBus().start()
         group.start("sim", "services.sim", [
-            *_rig_args(scn), "--devices", "can", "--start-on-query",
+            *_rig_args(scn, log_dir), "--devices", "can", "--start-on-query",
             "--force-can-interface", force_bus.interface, "--force-can-channel", force_bus.channel,
             "--motor-can-interface", motor_bus.interface, "--motor-can-channel", motor_bus.channel,
         ])

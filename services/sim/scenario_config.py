@@ -212,7 +212,8 @@ def add_override_args(parser: argparse.ArgumentParser) -> None:
                    help="the simulated contact: cattaneo (monotonic, the paper's) or memory "
                         "(Mindlin-Deresiewicz history by a spring row); the file's [rig] contact_model")
     g.add_argument("--load-profile", default=None, metavar='"t:f,..."',
-                   help="tangential load, seconds:newtons, linear between points")
+                   help="tangential load, seconds:newtons, linear between points; @FILE: read "
+                        "from FILE (points separated by commas or newlines)")
     g.add_argument("--law", choices=LAWS, default=None, help="grip law")
     g.add_argument("--gain", type=float, default=None, help="k_d of the law")
     g.add_argument("--duration", type=float, default=None, help="seconds")

@@ -32,6 +32,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from common.errors import ConfigError
 from common.mdr import SpringRows
@@ -77,7 +78,15 @@ class LoadProfile:
 
     @classmethod
     def parse(cls, text: str) -> LoadProfile:
-        """'t:f,t:f,...' (seconds:newtons). Raises ConfigError naming the bad point."""
+        """'t:f,t:f,...' (seconds:newtons), or '@FILE' for a file holding that text
+        (commas or newlines between the points): a long profile passes Linux's 128 kB
+        bound of one command-line argument. Raises ConfigError naming the bad point."""
+        if text.startswith("@"):
+            path = Path(text[1:])
+            try:
+                text = path.read_text().replace("\n", ",")
+            except OSError as err:
+                raise ConfigError(f"--load-profile @{path}: {err.strerror or err}") from err
         points = []
         for item in text.split(","):
             item = item.strip()
@@ -91,7 +100,9 @@ class LoadProfile:
         return cls(tuple(points))
 
     def text(self) -> str:
-        return ",".join(f"{t:g}:{f:g}" for t, f in self.points)
+        # 10 significant digits: a half-hour profile keeps its times to the microsecond
+        # (":g" kept six, 10 ms at t = 1800 s)
+        return ",".join(f"{t:.10g}:{f:.10g}" for t, f in self.points)
 
     def at(self, t_s: float) -> float:
         """The load at ``t_s``, N."""

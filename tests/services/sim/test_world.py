@@ -1,5 +1,6 @@
 """The simulated world: Hertz grip from the slider, Cattaneo-Mindlin state, gross slip."""
 
+import dataclasses
 import math
 
 import pytest
@@ -51,6 +52,31 @@ def test_load_profile():
     for bad in ("0:0,x:1", "2:0,1:1", "0:-1"):
         with pytest.raises(ConfigError):
             LoadProfile.parse(bad)
+
+
+def test_load_profile_from_a_file(tmp_path):
+    """'@FILE': a profile too long for one command-line argument (Linux: 128 kB)."""
+    path = tmp_path / "profile.txt"
+    path.write_text("0:0\n1:0\n1.2:1.0, 3:1.0\n")
+    assert LoadProfile.parse(f"@{path}") == LoadProfile.parse("0:0,1:0,1.2:1,3:1")
+    with pytest.raises(ConfigError, match="missing.txt"):
+        LoadProfile.parse(f"@{tmp_path / 'missing.txt'}")
+
+
+def test_the_realtime_runner_passes_a_long_profile_as_a_file(tmp_path):
+    from services.sim.realtime import _rig_args
+    from services.sim.scenario_config import load_scenario
+
+    points = tuple((i * 0.05, round(1 + (i % 7) * 0.1, 4)) for i in range(40_000))  # ~400 kB
+    scn = load_scenario("demo")
+    scn = dataclasses.replace(scn, load=LoadProfile(points))
+    args = _rig_args(scn, tmp_path / "logs")
+    value = args[args.index("--load-profile") + 1]
+    assert value.startswith("@") and len(value) < 4096
+    assert LoadProfile.parse(value) == LoadProfile.parse(LoadProfile(points).text())
+    assert max(abs(a[0] - b[0]) for a, b in zip(LoadProfile.parse(value).points, points, strict=True)) < 1e-6
+    short = _rig_args(dataclasses.replace(scn, load=LoadProfile(points[:3])), tmp_path / "x")
+    assert short[short.index("--load-profile") + 1] == LoadProfile(points[:3]).text()
 
 
 def test_model_validation():
