@@ -52,12 +52,13 @@ import math
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from common import keys
 from common.clock import StampCheck
-from common.config import RigSettings
+from common.config import RigSettings, config_of
 from common.errors import ConfigError, ContactImageError
 from common.estimation import (
     DEFAULT_MIN_TANGENTIAL_FORCE_N,
@@ -69,6 +70,7 @@ from common.history_estimation import SLIP_METHODS, HistoryEstimator, HistorySet
 from common.messages import Frame, SlipEstimate, Wrench, encode
 from common.prewarm import Prewarm, check_lead_ms
 from common.runtime import Runtime, Timer
+from common.settings import add_args, from_args, setting, settings_given, table_of
 from common.vision import ContactMeasurement, Template, Threshold, analyze_contact, load_image
 from services.estimator import template as tpl
 from services.estimator.alignment import Aligned, Lookup, WrenchBuffer, WrenchSample
@@ -87,6 +89,8 @@ WAITING_FOR_UNLOADED = "waiting_for_unloaded_contact"
 #: the reasons of the frames answered while there is no template
 TEMPLATE_REASONS = ("registering_template", "re_registering_template", WAITING_FOR_UNLOADED)
 STATS_KEY = "estimator/stats"
+#: the estimator's table in rig.toml
+SECTION = "estimator"
 #: a frame whose seq is this far past the previous one, at most, is the same camera's
 #: (frames lost between them); see EstimatorService._drop_frame
 MAX_SEQ_STEP = 100
@@ -103,52 +107,78 @@ class EstimatorSettings:
     """The estimator's settings; ``rig`` holds the finger and camera constants."""
 
     rig: RigSettings = field(default_factory=RigSettings)
-    max_skew_ms: float = 5.0
-    max_wait_ms: float = 20.0
-    alignment: str = "interpolate"
-    template_frames: int = 10
-    template_file: str | None = None
+    max_skew_ms: float = setting(
+        5.0, "a wrench sample around the frame stamp farther than this: wrench_skew_exceeded, ms")
+    max_wait_ms: float = setting(20.0, "how long a frame waits for the wrench to reach its stamp, ms")
+    alignment: str = setting(
+        "interpolate", "interpolate: wait for the wrench sample after the frame's stamp; extrapolate: "
+        "extend the line through the samples of the last --max-skew-ms instead, no wait "
+        "(lower latency, not reproducible by a replay)", choices=ALIGNMENTS)
+    template_frames: int = setting(10, "neutral frames averaged into the template")
+    template_file: str | None = setting(
+        None, "a neutral image to use as the template instead of the first frames",
+        name="template", metavar="FILE")
     # the template waits for a contact this unloaded: |f_l| at each frame's stamp. Well above
     # the sensor's noise (~0.003 N), and high enough that a load ramping from the first
     # frame (0.225 N/s) leaves the ten frames of a template below it; the mean load is
     # compensated, leaving about phi0 / 6 of its displacement (0.6 um at 0.1 N, mu 0.3, 8 N)
-    template_max_load_n: float = 0.1
+    template_max_load_n: float = setting(
+        0.1, "the template waits for frames with |f_l| at most this, N", metavar="N")
     # ... and this still: max - min of the dot's and the contact centroid's x and y over
     # the frames averaged (the dot is located to ~0.01 px)
-    template_still_px: float = 0.1
+    template_still_px: float = setting(
+        0.1, "... and a dot and contact centroid within this over the frames averaged, px",
+        metavar="PX")
     # after this long (frame stamps) with no such contact, take it under the load that remains
-    template_wait_s: float = 2.0
+    template_wait_s: float = setting(
+        2.0, "with no unloaded, still contact for this long, register under the load that "
+        "remains, compensated, s", metavar="S")
     # the file the template in use is kept in, for a restart; None: none (the default
     # here, so lockstep runs and replays are independent of earlier runs; the service's
     # command line defaults to the state directory, see template.default_store_path)
-    template_store: str | None = None
+    template_store: str | None = setting(
+        None, "keep the template in use in this file and take it up on start; auto: "
+        "$XDG_STATE_HOME/slipgrip/<rig>/estimator-template.npz; none: no store", metavar="PATH")
     wrench_buffer: int = 4096
     # one-sigma measurement noise, for phi_std: the dot is located to about 0.005 px
     # per frame at 2 grey levels of noise (docs/vision.md); the force to a few mN
-    displacement_noise_px: float = 0.005
-    force_noise_n: float = 0.003
+    displacement_noise_px: float = setting(
+        0.005, "one-sigma noise of the measured displacement, for phi_std, px")
+    force_noise_n: float = setting(0.003, "one-sigma noise of the tangential force, for phi_std, N")
     # one-sigma error of a frame's stamp against the wrench's (exposure vs stamp, the
     # sensor's filter): while the load changes it is an error in f_l of the load's
     # rate times this, which dominates phi_std at a load's onset (see _estimate)
-    stamp_error_ms: float = 2.0
+    stamp_error_ms: float = setting(
+        2.0, "one-sigma error of a frame's stamp against the wrench's; times the load's rate "
+        "it is a force error, for phi_std, ms")
     # the dot is stuck to the plate while the contact sticks; a frame-to-frame jump
     # larger than this is gross slip (the dot is located to ~0.01 px)
-    gross_slip_px: float = 0.3
+    gross_slip_px: float = setting(0.3, "a dot jump between frames above this is gross slip, px")
     # how long before its stamp a wrench was measured (bus transfer, the sensor's own
     # filter): subtracted from every wrench stamp before the alignment
-    wrench_latency_ms: float = 0.0
+    wrench_latency_ms: float = setting(
+        0.0, "how long before its stamp a wrench was measured (transfer, sensor filter); "
+        "subtracted before the alignment, ms")
     # this long before the next frame is due, run the newest frame's whole path again
     # without publishing, so the next frame finds warm caches; 0: off (see prewarm())
-    prewarm_ms: float = 0.0
+    prewarm_ms: float = setting(
+        0.0, "this long before the next frame is due, run the newest frame's path again "
+        "without publishing, so the next frame finds warm caches; for frame periods "
+        "of 10 ms and more; 0: off", metavar="MS")
     # how phi is estimated: "history" fits mu with a contact-memory model over the
     # history of (a, f_l, delta) (common.history_estimation); "inversion" inverts each
     # frame alone on the monotonic Cattaneo-Mindlin curve (common.estimation, the paper)
-    slip_method: str = "history"
+    slip_method: str = setting(
+        "history", "history: fit mu with a contact-memory model over the history of the contact; "
+        "inversion: invert each frame alone on the monotonic Cattaneo-Mindlin curve, the paper's",
+        choices=SLIP_METHODS)
     # history: how long a frame's evidence on mu counts, s
-    history_forget_s: float = 20.0
+    history_forget_s: float = setting(
+        20.0, "history: how long a frame's evidence on mu counts, s", metavar="S")
     # history: an estimate whose phi_std is above this is not acted on (invalid,
     # "mu_not_observed": no frame so far has said enough about mu)
-    max_phi_std: float = 0.05
+    max_phi_std: float = setting(
+        0.05, "history: an estimate with a larger phi_std is invalid, mu_not_observed")
 
     def __post_init__(self) -> None:
         if not self.max_skew_ms > 0:
@@ -856,79 +886,19 @@ def add_estimator_args(parser: argparse.ArgumentParser, *, template_store: str =
     """The estimator's own flags (the finger and camera flags come from common.config).
     ``template_store``: the default of ``--template-store``, ``none`` (a replay) or
     ``auto`` (the service: the state directory's file of its rig)."""
-    d = EstimatorSettings()
-    g = parser.add_argument_group("estimator")
-    g.add_argument("--max-skew-ms", type=float, default=d.max_skew_ms,
-                   help="a wrench neighbour farther than this from the frame stamp: invalid (%(default)s)")
-    g.add_argument("--max-wait-ms", type=float, default=d.max_wait_ms,
-                   help="how long a frame waits for the wrench to reach its stamp (%(default)s)")
-    g.add_argument("--alignment", choices=ALIGNMENTS, default=d.alignment,
-                   help="interpolate: wait for the wrench sample after the frame's stamp; extrapolate: "
-                        "extend the line through the samples of the last --max-skew-ms instead, no wait "
-                        "(lower latency, not reproducible by a replay) (%(default)s)")
-    g.add_argument("--template-frames", type=int, default=d.template_frames,
-                   help="neutral frames averaged into the template (%(default)s)")
-    g.add_argument("--template", default=None, metavar="FILE",
-                   help="a neutral image to use as the template instead of the first frames")
-    g.add_argument("--template-max-load-n", type=float, default=d.template_max_load_n, metavar="N",
-                   help="the template waits for frames with |f_l| at most this (%(default)s N)")
-    g.add_argument("--template-still-px", type=float, default=d.template_still_px, metavar="PX",
-                   help="... and a dot and contact centroid within this over the frames averaged "
-                        "(%(default)s px)")
-    g.add_argument("--template-wait-s", type=float, default=d.template_wait_s, metavar="S",
-                   help="with no unloaded, still contact for this long, register under the load that "
-                        "remains, compensated (%(default)s s)")
-    g.add_argument("--template-store", default=template_store, metavar="PATH",
-                   help="keep the template in use in this file and take it up on start; auto: "
-                        "$XDG_STATE_HOME/slipgrip/<rig>/estimator-template.npz; none: no store "
-                        "(%(default)s)")
-    g.add_argument("--wrench-latency-ms", type=float, default=d.wrench_latency_ms,
-                   help="how long before its stamp a wrench was measured (transfer, sensor filter); "
-                        "subtracted before the alignment (%(default)s ms)")
-    g.add_argument("--prewarm-ms", type=float, default=d.prewarm_ms, metavar="MS",
-                   help="this long before the next frame is due, run the newest frame's path again "
-                        "without publishing, so the next frame finds warm caches; for frame periods "
-                        "of 10 ms and more; 0: off (%(default)s)")
-    g.add_argument("--gross-slip-px", type=float, default=d.gross_slip_px,
-                   help="a dot jump between frames above this is gross slip (%(default)s px)")
-    g.add_argument("--displacement-noise-px", type=float, default=d.displacement_noise_px,
-                   help="one-sigma noise of the measured displacement, for phi_std (%(default)s px)")
-    g.add_argument("--force-noise-n", type=float, default=d.force_noise_n,
-                   help="one-sigma noise of the tangential force, for phi_std (%(default)s N)")
-    g.add_argument("--stamp-error-ms", type=float, default=d.stamp_error_ms,
-                   help="one-sigma error of a frame's stamp against the wrench's; times the load's "
-                        "rate it is a force error, for phi_std (%(default)s ms)")
-    g.add_argument("--slip-method", choices=SLIP_METHODS, default=d.slip_method,
-                   help="history: fit mu with a contact-memory model over the history of the contact; "
-                        "inversion: invert each frame alone on the monotonic Cattaneo-Mindlin curve, "
-                        "the paper's (%(default)s)")
-    g.add_argument("--history-forget-s", type=float, default=d.history_forget_s, metavar="S",
-                   help="history: how long a frame's evidence on mu counts (%(default)s s)")
-    g.add_argument("--max-phi-std", type=float, default=d.max_phi_std,
-                   help="history: an estimate with a larger phi_std is invalid, mu_not_observed "
-                        "(%(default)s)")
+    add_args(parser, EstimatorSettings, title="estimator", defaults={"template_store": template_store})
 
 
-def estimator_settings(args: argparse.Namespace, rig: RigSettings) -> EstimatorSettings:
-    """Settings from parsed flags; raises ConfigError naming a bad one."""
-    return EstimatorSettings(
-        rig=rig,
-        max_skew_ms=args.max_skew_ms,
-        max_wait_ms=args.max_wait_ms,
-        alignment=args.alignment,
-        template_frames=args.template_frames,
-        template_file=args.template,
-        template_max_load_n=args.template_max_load_n,
-        template_still_px=args.template_still_px,
-        template_wait_s=args.template_wait_s,
-        template_store=tpl.resolve_store(getattr(args, "template_store", None), getattr(args, "rig", None) or keys.DEFAULT_RIG),
-        displacement_noise_px=args.displacement_noise_px,
-        gross_slip_px=args.gross_slip_px,
-        wrench_latency_ms=args.wrench_latency_ms,
-        force_noise_n=args.force_noise_n,
-        stamp_error_ms=args.stamp_error_ms,
-        prewarm_ms=args.prewarm_ms,
-        slip_method=args.slip_method,
-        history_forget_s=args.history_forget_s,
-        max_phi_std=args.max_phi_std,
+def estimator_settings(args: argparse.Namespace, rig: RigSettings,
+                       toml: Mapping[str, Any] | None = None) -> EstimatorSettings:
+    """Settings from parsed flags over rig.toml ``[estimator]`` (``args.config`` or
+    ``toml``; keys: the fields' names); raises ConfigError naming a bad one."""
+    config = config_of(args) if toml is None else toml
+    store = getattr(args, "template_store", None)
+    table = table_of(config, SECTION)
+    if not settings_given(args, "template_store") and "template_store" in table:
+        store = table["template_store"]
+    return from_args(
+        EstimatorSettings, args, config, section=SECTION, rig=rig,
+        template_store=tpl.resolve_store(store, getattr(args, "rig", None) or keys.DEFAULT_RIG),
     )
