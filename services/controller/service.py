@@ -24,14 +24,27 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
+from typing import Any
 
 from common import keys
 from common.clock import StampCheck
-from common.control import LAWS, ControlSettings
+from common.config import config_of
+from common.control import ControlSettings
 from common.errors import ConfigError
 from common.messages import CurrentCommand, GripCommand, MotorState, SlipEstimate, Wrench
 from common.runtime import Runtime
+from common.settings import (
+    Flag,
+    add_args,
+    from_args,
+    nested,
+    on_off,
+    setting,
+    settings_given,
+    table_of,
+)
 from common.transmission import Transmission
 from services.controller.core import Decision, GripController
 
@@ -43,23 +56,53 @@ RESUME_TOLERANCE_N = 1e-6
 #: with nothing heard on the bus, the wait for motor/state ends this many resume waits
 #: after start-up (see ControllerService._resume_deadline)
 RESUME_WAIT_UNHEARD_FACTOR = 5
+#: the controller's table in rig.toml
+SECTION = "controller"
+_LAW_GROUP = "control law"
+_TRANSMISSION_GROUP = "transmission (grip force -> motor current)"
 
 
 @dataclass(frozen=True)
 class ControllerSettings:
     """Everything the controller service needs; validated by the parts it builds."""
 
-    control: ControlSettings = field(default_factory=ControlSettings)
-    transmission: Transmission = field(default_factory=Transmission)
-    initial_grip_force_n: float = 1.0
-    max_current_a: float = 1.0
-    stale_after_ms: float = 100.0
+    control: ControlSettings = nested(ControlSettings, title=_LAW_GROUP, flags={
+        "law": Flag("grip law"),
+        "phi_target": Flag("Phi_d"),
+        "gain": Flag("k_d: N per unit phi for 'paper' (0.3); 1/unit phi for 'normalized' (2.5, a "
+                     "loop gain k_d phi_d of 0.5) and 'feedforward' (0.5: mu_hat filter weight 0.1)",
+                     show="per law"),
+        "min_grip_force_n": Flag("lowest grip commanded, N"),
+        "max_grip_force_n": Flag("highest grip commanded, N"),
+        "max_rate_n_per_s": Flag("fastest rise of the grip, N/s"),
+    })
+    transmission: Transmission = nested(Transmission, title=_TRANSMISSION_GROUP, flags={
+        "torque_constant_nm_per_a": Flag("motor torque constant, N m/A"),
+        "gear_ratio": Flag("gearbox ratio"),
+        "pinion_radius_m": Flag("pinion radius, m"),
+        "efficiency": Flag("transmission efficiency"),
+    })
+    initial_grip_force_n: float = setting(1.0, "start-up grip before the first valid estimate, N")
+    max_current_a: float = setting(1.0, "current clamp, A")
+    stale_after_ms: float = setting(
+        100.0, "an estimate older than this holds the grip, ms (3 frames at 30 fps)")
     startup_period_s: float = 0.05
-    mu_prior: float | None = 0.3
-    load_lead_ms: float = 0.0
-    reflex_gain: float = 0.5
-    resume_wait_ms: float = 1000.0
-    own_grip_guard: bool = False
+    mu_prior: float | None = setting(
+        0.3, "feedforward: the lowest friction expected, used until mu is estimated "
+        "(a safe bound, not knowledge of mu)")
+    load_lead_ms: float = setting(
+        0.0, "feedforward: grip ahead of a rising load by this much (set it to the actuator's "
+        "lag, about 30 ms on the simulated rig), ms")
+    reflex_gain: float = setting(
+        0.5, "on gross slip (the dot moved) grip (1 + gain) times harder at once; 0: off")
+    resume_wait_ms: float = setting(
+        1000.0, "at start-up, wait this long after the first wrench or estimate (5 times this "
+        "after start-up if none comes) for motor/state, and start from the grip the drive "
+        "holds if it is more than the start-up grip, ms")
+    own_grip_guard: bool = setting(
+        False, "at a steady load, bound a phi that rose only because the grip rose to what "
+        "physics allows, so the grip never rises because it rose; for --slip-method inversion",
+        parse=on_off, metavar="{on,off}")
 
     def __post_init__(self) -> None:
         if not 0 <= self.resume_wait_ms <= 60_000:
@@ -236,73 +279,20 @@ class ControllerService:
 
 
 def add_controller_args(parser: argparse.ArgumentParser) -> None:
-    """The controller's own flags (defaults: the paper's experiment)."""
-    d, t = ControlSettings(), Transmission()
-    g = parser.add_argument_group("control law")
-    g.add_argument("--law", choices=LAWS, default=d.law, help="grip law (%(default)s)")
-    g.add_argument("--phi-target", type=float, default=d.phi_target, help="Phi_d (%(default)s)")
-    g.add_argument("--gain", type=float, default=None,
-                   help="k_d: N per unit phi for 'paper' (0.3); 1/unit phi for 'normalized' (2.5, "
-                        "a loop gain k_d phi_d of 0.5) and 'feedforward' (0.5: mu_hat filter weight 0.1)")
-    g.add_argument("--min-grip-force-n", type=float, default=d.min_grip_force_n)
-    g.add_argument("--max-grip-force-n", type=float, default=d.max_grip_force_n)
-    g.add_argument("--max-rate-n-per-s", type=float, default=d.max_rate_n_per_s)
-    g.add_argument("--initial-grip-force-n", type=float, default=1.0,
-                   help="start-up grip before the first valid estimate (%(default)s N)")
-    g.add_argument("--mu-prior", type=float, default=0.3,
-                   help="feedforward: the lowest friction expected, used until mu is estimated "
-                        "(a safe bound, not knowledge of mu; %(default)s)")
-    g.add_argument("--load-lead-ms", type=float, default=0.0,
-                   help="feedforward: grip ahead of a rising load by this much (set it to the "
-                        "actuator's lag, about 30 ms on the simulated rig; %(default)s)")
-    g.add_argument("--reflex-gain", type=float, default=0.5,
-                   help="on gross slip (the dot moved) grip (1 + gain) times harder at once; 0: off "
-                        "(%(default)s)")
-    g.add_argument("--resume-wait-ms", type=float, default=1000.0,
-                   help="at start-up, wait this long after the first wrench or estimate (5 times "
-                        "this after start-up if none comes) for motor/state, and start from the grip "
-                        "the drive holds if it is more than the start-up grip (%(default)s ms)")
-    g.add_argument("--own-grip-guard", choices=("on", "off"), default="off",
-                   help="at a steady load, bound a phi that rose only because the grip rose to what "
-                        "physics allows, so the grip never rises because it rose; for --slip-method inversion "
-                        "(%(default)s)")
-    g.add_argument("--stale-after-ms", type=float, default=100.0,
-                   help="an estimate older than this holds the grip (%(default)s ms, 3 frames at 30 fps)")
-    m = parser.add_argument_group("transmission (grip force -> motor current)")
-    m.add_argument("--torque-constant-nm-per-a", type=float, default=t.torque_constant_nm_per_a)
-    m.add_argument("--gear-ratio", type=float, default=t.gear_ratio)
-    m.add_argument("--pinion-radius-m", type=float, default=t.pinion_radius_m)
-    m.add_argument("--efficiency", type=float, default=t.efficiency)
-    m.add_argument("--max-current-a", type=float, default=1.0, help="clamp (%(default)s A)")
+    """The controller's own flags (defaults: the paper's experiment; ``--gain``'s
+    depends on the law)."""
+    add_args(parser, ControllerSettings, title=_LAW_GROUP, defaults={"gain": None})
 
 
 DEFAULT_GAIN = {"paper": 0.3, "normalized": 2.5, "feedforward": 0.5}
 
 
-def controller_settings(args: argparse.Namespace) -> ControllerSettings:
-    """Build the settings from parsed flags; raises ConfigError naming a bad one."""
-    gain = args.gain if args.gain is not None else DEFAULT_GAIN[args.law]
-    return ControllerSettings(
-        control=ControlSettings(
-            law=args.law,
-            phi_target=args.phi_target,
-            gain=gain,
-            min_grip_force_n=args.min_grip_force_n,
-            max_grip_force_n=args.max_grip_force_n,
-            max_rate_n_per_s=args.max_rate_n_per_s,
-        ),
-        transmission=Transmission(
-            torque_constant_nm_per_a=args.torque_constant_nm_per_a,
-            gear_ratio=args.gear_ratio,
-            pinion_radius_m=args.pinion_radius_m,
-            efficiency=args.efficiency,
-        ),
-        initial_grip_force_n=args.initial_grip_force_n,
-        max_current_a=args.max_current_a,
-        stale_after_ms=args.stale_after_ms,
-        mu_prior=args.mu_prior,
-        load_lead_ms=args.load_lead_ms,
-        reflex_gain=args.reflex_gain,
-        resume_wait_ms=args.resume_wait_ms,
-        own_grip_guard=args.own_grip_guard == "on",
-    )
+def controller_settings(args: argparse.Namespace, toml: Mapping[str, Any] | None = None) -> ControllerSettings:
+    """Build the settings from parsed flags over rig.toml ``[controller]`` (``args.config``
+    or ``toml``; keys: the fields' names); raises ConfigError naming a bad one."""
+    config = config_of(args) if toml is None else toml
+    settings = from_args(ControllerSettings, args, config, section=SECTION)
+    if not (settings_given(args, "gain") or "gain" in table_of(config, SECTION)):
+        control = replace(settings.control, gain=DEFAULT_GAIN[settings.control.law])
+        settings = replace(settings, control=control)
+    return settings
