@@ -298,6 +298,8 @@ def _coerce(e: Entry, value: Any, where: str) -> Any:
             value = e.parse(value)
         elif e.kind is float and isinstance(value, int | float) and not isinstance(value, bool):
             value = float(value)
+        elif e.kind is int and isinstance(value, float) and value.is_integer():
+            value = int(value)
         elif e.kind is Path and isinstance(value, str):
             value = Path(value)
         elif choices is None and not (isinstance(value, e.kind) and

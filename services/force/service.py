@@ -36,7 +36,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -47,16 +47,25 @@ import numpy as np
 from common import keys
 from common.canbus import (
     CanSettings,
-    add_can_args,
     canopen_cob_ids,
     check_id_collisions,
     netcanoem_ids,
     open_bus,
 )
-from common.config import load_rig_toml
+from common.config import config_of
 from common.errors import ConfigError, DeviceError, DeviceTimeoutError
 from common.messages import Wrench
 from common.runtime import Runtime
+from common.settings import (
+    Flag,
+    add_args,
+    from_args,
+    int_auto,
+    nested,
+    setting,
+    settings_given,
+    table_of,
+)
 from services.force import netcanoem as table
 from services.force import protocol
 from services.force import tare_store as store
@@ -76,35 +85,56 @@ DEFAULT_TARE_SAMPLES = 100
 #: Good samples kept to judge, when a tare is asked for, whether the sensor reads a
 #: load (0.1 s at 500 Hz; the gauge noise of the mean is a seventh of one sample's).
 RECENT_SAMPLES = 50
+#: the force service's table in rig.toml
+SECTION = "force"
+_CAN_GROUP = "CAN bus (python-can; unset = python-can's own config)"
+#: the CAN flags, keyed in [force] as can_interface, can_channel, can_bitrate
+CAN_FLAGS = {
+    "interface": Flag("python-can interface: socketcan, virtual, remote, pcan, ...; unset: "
+                      "CAN_INTERFACE or the python-can config file", name="can-interface",
+                      key="can_interface", show="python-can's config"),
+    "channel": Flag("channel: can0, vcan0, ws://127.0.0.1:PORT/ for remote; unset: CAN_CHANNEL",
+                    name="can-channel", key="can_channel", show="python-can's config"),
+    "bitrate": Flag("bit rate in bit/s, e.g. 1000000; unset: CAN_BITRATE or the interface's",
+                    name="can-bitrate", key="can_bitrate", show="python-can's config"),
+}
 
 
 @dataclass(frozen=True)
 class ForceSettings:
     """The force service's settings (flags of :func:`add_force_args`)."""
 
-    can: CanSettings = field(default_factory=CanSettings)
-    base_id: int = table.DEFAULT_BASE_ID
-    calibration: int = 0
-    rate_hz: float = 500.0
-    timeout_ms: float = 10.0
-    startup_timeout_ms: float = 200.0
+    can: CanSettings = nested(CanSettings, title=_CAN_GROUP, flags=CAN_FLAGS)
+    base_id: int = setting(
+        table.DEFAULT_BASE_ID, "the board's base CAN ID, 0x00..0x7f (the factory setting: IDs "
+        "0x200..0x20f)", parse=int_auto, show=f"{table.DEFAULT_BASE_ID:#x}")
+    calibration: int = setting(0, "active calibration index 0..15")
+    rate_hz: float = setting(500.0, "poll rate, Hz")
+    timeout_ms: float = setting(10.0, "reply timeout of one poll, ms")
+    startup_timeout_ms: float = setting(200.0, "reply timeout of each start-up request, ms")
     #: How long start-up keeps asking a silent board (it may be powering up, or a
     #: simulated board may start after this service), in s.
-    connect_wait_s: float = 5.0
-    tare_samples: int = 100
-    fault_after: int = 10
+    connect_wait_s: float = setting(5.0, "how long start-up retries a silent board before giving up, s")
+    tare_samples: int = setting(100, "samples averaged for the tare; 0: no tare")
+    fault_after: int = setting(10, "consecutive missed polls that make a fault")
     #: CANopen node ID of the drive sharing the bus (0: no drive on this bus). 0 by
     #: default: the factory board (base 0x20, IDs 0x200..0x20F) collides with
     #: nodes 1..15 (RPDO1) and runs at 250 kbit/s, so it has a bus of its own.
-    drive_node_id: int = 0
+    drive_node_id: int = setting(
+        0, "CANopen node ID of the drive on the same bus, checked for ID collisions; 0: none")
     #: Where the tare is kept across restarts (None: not kept). The command line's
     #: default is :func:`services.force.tare_store.default_path` of the rig.
-    tare_store: Path | None = None
+    tare_store: Path | None = setting(
+        None, "file the tare is kept in across restarts; 'none': not kept (XDG_STATE_HOME "
+        "defaulting to ~/.local/state when unset or not absolute)", parse=str, metavar="PATH|none",
+        show="$XDG_STATE_HOME/slipgrip/<rig>/force-tare.json")
     #: A tare that would move the zero by more than this, tangentially (hypot of fx,
     #: fy) or along the normal (|fz|), in N, is taken for a load and refused unless
     #: forced. A raw sensor drifts by less; a held object shows well above.
-    tare_max_tangential_n: float = 0.1
-    tare_max_normal_n: float = 2.0
+    tare_max_tangential_n: float = setting(
+        0.1, "a tare moving the zero by more than this tangentially (N) is a load: refused "
+        "unless forced")
+    tare_max_normal_n: float = setting(2.0, "the same along the normal, |fz| (N)")
 
     def __post_init__(self) -> None:
         if not 0 <= self.base_id <= 0x7F:
@@ -147,67 +177,10 @@ class ForceSettings:
         )
 
 
-def _int_auto(text: str) -> int:
-    try:
-        return int(text, 0)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected an integer such as 0x7f, got {text!r}") from err
-
-
-# (setting, flag type, help); the default comes from ForceSettings, %(default)s in help.
-_FLAGS: tuple[tuple[str, Callable[[str], Any], str], ...] = (
-    ("base_id", _int_auto, "the board's base CAN ID, 0x00..0x7f (default 0x20, the factory setting: IDs 0x200..0x20f)"),
-    ("calibration", int, "active calibration index 0..15 (default %(default)s)"),
-    ("rate_hz", float, "poll rate (default %(default)s)"),
-    ("timeout_ms", float, "reply timeout of one poll (default %(default)s)"),
-    ("startup_timeout_ms", float, "reply timeout of each start-up request (default %(default)s)"),
-    (
-        "connect_wait_s",
-        float,
-        "how long start-up retries a silent board before giving up (default %(default)s)",
-    ),
-    ("tare_samples", int, "samples averaged for the tare; 0: no tare (default %(default)s)"),
-    ("fault_after", int, "consecutive missed polls that make a fault (default %(default)s)"),
-    (
-        "tare_max_tangential_n",
-        float,
-        "a tare moving the zero by more than this tangentially (N) is a load: refused "
-        "unless forced (default %(default)s)",
-    ),
-    (
-        "tare_max_normal_n",
-        float,
-        "the same along the normal, |fz| (N) (default %(default)s)",
-    ),
-    (
-        "drive_node_id",
-        int,
-        "CANopen node ID of the drive on the same bus, checked for ID collisions; "
-        "0: none (default %(default)s)",
-    ),
-)
-_CAN_KEYS = ("can_interface", "can_channel", "can_bitrate")
-_TARE_STORE_KEY = "tare_store"
-
-
 def add_force_args(parser: argparse.ArgumentParser) -> None:
-    """The force service's flags (CAN flags included). Each defaults to None, so
-    :func:`force_settings` can tell a flag from the rig.toml value under it."""
-    add_can_args(parser)
-    group = parser.add_argument_group("force sensor (flags override rig.toml [force])")
-    for name, kind, text in _FLAGS:
-        default = ForceSettings.__dataclass_fields__[name].default
-        group.add_argument(
-            "--" + name.replace("_", "-"), type=kind, default=None, help=text % {"default": default}
-        )
-    group.add_argument(
-        "--tare-store",
-        default=None,
-        metavar="PATH|none",
-        help="file the tare is kept in across restarts; 'none': not kept "
-        "(default $XDG_STATE_HOME/slipgrip/<rig>/force-tare.json, XDG_STATE_HOME "
-        "defaulting to ~/.local/state when unset or not absolute)",
-    )
+    """The force service's flags (CAN flags included); a flag given wins over
+    rig.toml ``[force]``."""
+    add_args(parser, ForceSettings, title="force sensor (flags override rig.toml [force])")
 
 
 def force_settings(args: argparse.Namespace, toml: dict[str, Any] | None = None) -> ForceSettings:
@@ -217,40 +190,17 @@ def force_settings(args: argparse.Namespace, toml: dict[str, Any] | None = None)
     ``can_channel``, ``can_bitrate``, ``tare_store``; the tare store defaults to
     :func:`services.force.tare_store.default_path` of ``args.rig``. Raises
     ConfigError on a bad or unknown value."""
-    if toml is None:
-        path = getattr(args, "config", None)
-        toml = load_rig_toml(path) if path else {}
-    table_ = toml.get("force", {})
-    if not isinstance(table_, dict):
-        raise ConfigError("rig.toml [force] must be a table")
-    known = {name for name, _, _ in _FLAGS} | set(_CAN_KEYS) | {_TARE_STORE_KEY}
-    unknown = sorted(set(table_) - known)
-    if unknown:
-        raise ConfigError(f"rig.toml [force]: unknown keys {unknown}; known: {sorted(known)}")
-    a = vars(args)
-    values: dict[str, Any] = {}
-    for name, kind, _ in _FLAGS:
-        flag = a.get(name)
-        if flag is not None:
-            values[name] = flag
-        elif name in table_:
-            try:
-                values[name] = int(table_[name]) if kind is not float else float(table_[name])
-            except (TypeError, ValueError) as err:
-                raise ConfigError(f"rig.toml [force] {name} = {table_[name]!r}: {err}") from err
-    can_settings = CanSettings(
-        interface=a.get("can_interface") or table_.get("can_interface"),
-        channel=a.get("can_channel") or table_.get("can_channel"),
-        bitrate=a.get("can_bitrate") or table_.get("can_bitrate"),
-    )
-    tare_path = a.get(_TARE_STORE_KEY) or table_.get(_TARE_STORE_KEY)
+    config = config_of(args) if toml is None else toml
+    tare_path = getattr(args, "tare_store", None)
+    if not settings_given(args, "tare_store"):
+        tare_path = table_of(config, SECTION).get("tare_store")
     if tare_path is None:
-        values[_TARE_STORE_KEY] = store.default_path(a.get("rig") or keys.DEFAULT_RIG)
+        tare: Path | None = store.default_path(getattr(args, "rig", None) or keys.DEFAULT_RIG)
     elif not isinstance(tare_path, str) or not tare_path:
         raise ConfigError(f"tare_store {tare_path!r}: a path, or 'none'")
     else:
-        values[_TARE_STORE_KEY] = None if tare_path.lower() == store.NONE else Path(tare_path)
-    return ForceSettings(can=can_settings, **values)
+        tare = None if tare_path.lower() == store.NONE else Path(tare_path)
+    return from_args(ForceSettings, args, config, section=SECTION, tare_store=tare)
 
 
 @dataclass
