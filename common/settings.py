@@ -62,6 +62,9 @@ class Flag:
     ConfigError names the setting.
     ``show``: the default as help and README write it, where ``str`` of the value
     does not say it (None meaning "the drive's own").
+    ``scale``: the flag's units per unit of the field, where the flag takes
+    another unit (``--command-timeout-ms`` of ``command_timeout_s``: 1000); the
+    config file's key is the field's, in the field's unit.
     ``cli``: False: a config-file key only, no flag.
     """
 
@@ -73,6 +76,7 @@ class Flag:
     choices: tuple[Any, ...] | None = None
     metavar: str | None = None
     show: str | None = None
+    scale: float | None = None
     cli: bool = True
 
 
@@ -146,6 +150,13 @@ class Entry:
         return self.option[2:].replace("-", "_")
 
     @property
+    def cli_default(self) -> Any:
+        """The flag's default: the field's, in the flag's unit."""
+        if self.flag.scale is not None and self.default is not None:
+            return self.default * self.flag.scale
+        return self.default
+
+    @property
     def key(self) -> str:
         return self.flag.key or self.path[-1]
 
@@ -216,7 +227,7 @@ def shown_default(entry: Entry, default: Any = MISSING) -> str:
     """The default as help and README tables write it: ``Flag.show``, else ``off``
     for a switch or False, ``none`` for None, a float in its shortest exact form.
     ``default``: a parser's own default, where it is not the field's."""
-    value = entry.default if default is MISSING else default
+    value = entry.cli_default if default is MISSING else default
     if entry.flag.show is not None and (default is MISSING or default is None):
         return entry.flag.show
     if entry.switch or value is False:
@@ -249,6 +260,14 @@ class _Given(argparse.Action):
         setattr(namespace, GIVEN_ATTR, getattr(namespace, GIVEN_ATTR, frozenset()) | {self.dest})
 
 
+def argument_group(parser: argparse.ArgumentParser, title: str) -> Any:
+    """The parser's argument group of this title, made if it has none yet."""
+    for group in parser._action_groups:
+        if group.title == title:
+            return group
+    return parser.add_argument_group(title)
+
+
 def add_args(parser: argparse.ArgumentParser, cls: type, *, title: str | None = None,
              defaults: Mapping[str, Any] | None = None, skip: Sequence[str] = ()) -> None:
     """Add the flags of the settings dataclass ``cls`` to ``parser``, in argument
@@ -262,8 +281,8 @@ def add_args(parser: argparse.ArgumentParser, cls: type, *, title: str | None = 
         if not e.flag.cli or e.dest in skip:
             continue
         if e.title not in groups:
-            groups[e.title] = parser.add_argument_group(e.title) if e.title else parser
-        default = (defaults or {}).get(e.dest, e.default)
+            groups[e.title] = argument_group(parser, e.title) if e.title else parser
+        default = (defaults or {}).get(e.dest, e.cli_default)
         shown = shown_default(e, default if defaults and e.dest in defaults else MISSING)
         text = f"{e.flag.help} (default {shown})"
         kwargs: dict[str, Any] = {"default": default, "help": text.replace("%", "%%"), "action": _Given}
@@ -351,6 +370,8 @@ def from_args(cls: type[T], args: argparse.Namespace | None = None,
             value = getattr(args, e.dest)
             if e.flag.convert is not None:
                 value = e.flag.convert(value)
+            if e.flag.scale is not None and value is not None:
+                value = value / e.flag.scale
             values[e.path] = value
         elif e.key in table:
             values[e.path] = _coerce(e, table[e.key], f"[{e.section}] {e.key}")

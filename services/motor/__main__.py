@@ -5,12 +5,15 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from dataclasses import dataclass
 
 import canopen
 
 from common.canbus import add_can_args, open_bus
+from common.config import config_of
 from common.errors import ConfigError, DeviceError
 from common.runtime import run_service
+from common.settings import Flag, add_args, argument_group, from_args, nested
 from common.transport import add_common_args
 from common.tuning import add_tuning_args
 from services.motor.master import Epos4Master, MasterConfig
@@ -18,6 +21,37 @@ from services.motor.service import MotorService, MotorSettings
 from services.motor.simulated import SimulatedDriveConfig, SimulatedEpos4
 
 logger = logging.getLogger(__name__)
+#: the motor service's table in rig.toml
+SECTION = "motor"
+
+
+_DRIVE_GROUP = "drive"
+#: the help of MasterConfig's fields that are flags (the others keep their defaults)
+_DRIVE_FLAGS = {
+    "node_id": Flag("CANopen node id"),
+    "rate_hz": Flag("SYNC and motor/state rate, Hz"),
+    "max_current_a": Flag("set-points are clamped to +-this, A"),
+    "torque_constant_nm_per_a": Flag("motor torque constant, N m/A", show="drive's 0x3001:05"),
+    "counts_per_rev": Flag("encoder increments per motor revolution (quadcounts)"),
+    "gear_ratio": Flag("motor revolutions per pinion revolution"),
+    "pinion_radius_m": Flag("pinion pitch radius for position/velocity, m"),
+    "watchdog_ms": Flag("the drive keeps the last current this long after the master's heartbeat "
+                        "stopped, then reacts as --abort-connection-option says (heartbeat "
+                        "consumer 0x1016; 0: off, hold for ever), ms"),
+    "abort_connection_option": Flag("the drive's reaction after --watchdog-ms without a master "
+                                    "(0x6007): 0 none (hold for ever), 1 fault, 2 disable voltage, "
+                                    "3 quick stop (0 A, no fault latched)", choices=(0, 1, 2, 3)),
+    "master_node_id": Flag("node id of the master's own heartbeat 0x700+id"),
+}
+
+
+@dataclass(frozen=True)
+class MotorArgs:
+    """The motor service's settings: the drive's and the service's (rig.toml ``[motor]``,
+    keyed by the fields' names)."""
+
+    drive: MasterConfig = nested(MasterConfig, title=_DRIVE_GROUP, flags=_DRIVE_FLAGS)
+    service: MotorSettings = nested(MotorSettings, title=_DRIVE_GROUP)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -29,41 +63,16 @@ def build_parser() -> argparse.ArgumentParser:
     add_common_args(parser)
     add_tuning_args(parser)
     add_can_args(parser)
-    g = parser.add_argument_group("drive")
-    g.add_argument("--node-id", type=int, default=1, help="CANopen node id (default 1)")
-    g.add_argument("--rate-hz", type=float, default=100.0,
-                   help="SYNC and motor/state rate (default 100)")
-    g.add_argument("--max-current-a", type=float, default=1.0,
-                   help="set-points are clamped to +-this (default 1.0 A)")
-    g.add_argument("--command-timeout-ms", type=float, default=500.0,
-                   help="a command older than this triggers --on-timeout (default 500: "
-                   "15 frames, not tripped by a loaded 2-core machine)")
-    g.add_argument("--on-timeout", choices=("hold", "release"), default="hold",
-                   help="hold: keep the last current (default); release: 0 A")
-    g.add_argument("--hold-on-exit", action="store_true",
-                   help="on SIGINT/SIGTERM leave the drive enabled at its last current "
-                   "(default: 0 A and disabled)")
-    g.add_argument("--torque-constant-nm-per-a", type=float, default=None,
-                   help="motor torque constant (default: the drive's 0x3001:05)")
-    g.add_argument("--counts-per-rev", type=int, default=4096,
-                   help="encoder increments per motor revolution (quadcounts; default 4096)")
-    g.add_argument("--gear-ratio", type=float, default=1.0,
-                   help="motor revolutions per pinion revolution (default 1)")
-    g.add_argument("--pinion-radius-m", type=float, default=0.01,
-                   help="pinion pitch radius for position/velocity in m (default 0.01)")
-    g.add_argument("--watchdog-ms", type=int, default=MasterConfig.watchdog_ms,
-                   help="the drive keeps the last current this long after the master's "
-                   "heartbeat stopped, then reacts as --abort-connection-option says "
-                   "(heartbeat consumer 0x1016; 0: off, hold for ever; default %(default)s)")
-    g.add_argument("--abort-connection-option", type=int, choices=(0, 1, 2, 3), default=3,
-                   help="the drive's reaction after --watchdog-ms without a master (0x6007): "
-                   "0 none (hold for ever), 1 fault, 2 disable voltage, 3 quick stop "
-                   "(default 3: 0 A, no fault latched)")
-    g.add_argument("--master-node-id", type=int, default=127,
-                   help="node id of the master's own heartbeat 0x700+id (default 127)")
-    g.add_argument("--simulated-drive", action="store_true",
-                   help="also run a simulated EPOS4 in this process on the same CAN bus")
+    add_args(parser, MotorArgs)
+    argument_group(parser, _DRIVE_GROUP).add_argument(
+        "--simulated-drive", action="store_true",
+        help="also run a simulated EPOS4 in this process on the same CAN bus")
     return parser
+
+
+def motor_args(args: argparse.Namespace) -> MotorArgs:
+    """The settings of parsed flags over rig.toml ``[motor]``; raises ConfigError."""
+    return from_args(MotorArgs, args, config_of(args), section=SECTION)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -75,15 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.log_level != "DEBUG":  # canopen logs every SDO transfer at INFO
         logging.getLogger("canopen").setLevel(logging.WARNING)
     try:
-        config = MasterConfig(
-            node_id=args.node_id, rate_hz=args.rate_hz, max_current_a=args.max_current_a,
-            torque_constant_nm_per_a=args.torque_constant_nm_per_a,
-            counts_per_rev=args.counts_per_rev, gear_ratio=args.gear_ratio,
-            pinion_radius_m=args.pinion_radius_m, watchdog_ms=args.watchdog_ms,
-            abort_connection_option=args.abort_connection_option,
-            master_node_id=args.master_node_id)
-        settings = MotorSettings(command_timeout_s=args.command_timeout_ms / 1000.0,
-                                 on_timeout=args.on_timeout, hold_on_exit=args.hold_on_exit)
+        settings = motor_args(args)
     except ConfigError as err:
         print(f"motor: {err}", file=sys.stderr)
         return 2
@@ -94,12 +95,12 @@ def main(argv: list[str] | None = None) -> int:
             sim_network = canopen.Network(open_bus(args))
             sim_network.connect()
             networks.append(sim_network)
-            drive = SimulatedEpos4(sim_network, SimulatedDriveConfig(node_id=args.node_id))
+            drive = SimulatedEpos4(sim_network, SimulatedDriveConfig(node_id=settings.drive.node_id))
             drive.start()
         network = canopen.Network(open_bus(args))
         network.connect()
         networks.append(network)
-        service = MotorService(Epos4Master(network, config), settings)
+        service = MotorService(Epos4Master(network, settings.drive), settings.service)
         return run_service(service, args)
     except DeviceError as err:
         logger.error("motor: %s", err)

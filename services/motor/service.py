@@ -31,6 +31,7 @@ from common import keys
 from common.errors import ConfigError, DeviceError, DeviceFaultError, MessageError
 from common.messages import CurrentCommand, Estop, MotorState
 from common.runtime import Runtime
+from common.settings import setting
 from services.motor.master import Epos4Master
 
 logger = logging.getLogger(__name__)
@@ -58,9 +59,13 @@ class MotorSettings:
     service stops (default: 0 A and disabled).
     """
 
-    command_timeout_s: float = 0.5
-    on_timeout: TimeoutPolicy = "hold"
-    hold_on_exit: bool = False
+    command_timeout_s: float = setting(
+        0.5, "a command older than this triggers --on-timeout, ms (15 frames, not tripped by a "
+        "loaded 2-core machine)", name="command-timeout-ms", scale=1000.0)
+    on_timeout: TimeoutPolicy = setting("hold", "hold: keep the last current; release: 0 A")
+    hold_on_exit: bool = setting(
+        False, "on SIGINT/SIGTERM leave the drive enabled at its last current (else: 0 A and "
+        "disabled)")
 
     def __post_init__(self) -> None:
         if not 0.001 <= self.command_timeout_s <= 60.0:
