@@ -284,7 +284,8 @@ def add_args(parser: argparse.ArgumentParser, cls: type, *, title: str | None = 
             groups[e.title] = argument_group(parser, e.title) if e.title else parser
         default = (defaults or {}).get(e.dest, e.cli_default)
         shown = shown_default(e, default if defaults and e.dest in defaults else MISSING)
-        text = f"{e.flag.help} (default {shown})"
+        # a shown default in brackets says it all: "(required)"
+        text = f"{e.flag.help} {shown}" if shown.startswith("(") else f"{e.flag.help} (default {shown})"
         kwargs: dict[str, Any] = {"default": default, "help": text.replace("%", "%%"), "action": _Given}
         if e.switch:
             kwargs.update(nargs=0, const=not e.default)

@@ -12,12 +12,20 @@ import argparse
 import dataclasses
 import logging
 import sys
-from pathlib import Path
-from typing import Any
 
-from common.config import load_rig_toml, rig_settings
+from common.config import config_of, rig_settings
 from common.errors import ConfigError, DeviceError
 from common.runtime import run_service
+from common.settings import (
+    Flag,
+    add_args,
+    argument_group,
+    entries,
+    from_args,
+    nested,
+    settings_given,
+    table_of,
+)
 from common.transport import add_common_args
 from common.tuning import add_tuning_args
 
@@ -26,106 +34,86 @@ from .service import CameraService
 
 logger = logging.getLogger("services.camera")
 
-# flag dest -> config field, where they differ
-_FIELD_OF_FLAG = {"no_driver_stamp": "driver_stamp"}
-# flags that belong to one source or another (warned about when given to the wrong one)
-_SOURCE_FLAGS = {
-    "width", "height", "device", "latency_ms", "no_driver_stamp", "fourcc", "open_timeout_s",
-    "path", "loop", "pixels_per_m", "noise_std", "blur_px", "seed", "truth_timeout_s",
+_SOURCE_GROUPS = {"opencv": "opencv source", "file": "file source", "sim": "sim source"}
+#: the help of the backends' config fields (their classes, in camera.py, carry none)
+_FLAGS = {
+    "fps": Flag("frame rate, frames/s"),
+    "width": Flag("opencv/sim: image width, px"),
+    "height": Flag("opencv/sim: image height, px"),
+    "device": Flag("device index or path: 0, /dev/video0"),
+    "latency_ms": Flag("capture-to-read delay subtracted from the read time when the driver "
+                       "gives no capture stamp, ms"),
+    "driver_stamp": Flag("ignore the driver's capture stamp; stamp with read time - latency",
+                         name="no-driver-stamp"),
+    "fourcc": Flag("pixel format to ask for: MJPG, YUYV", show="device default"),
+    "open_timeout_s": Flag("how long to wait for the device to open and for a frame, s"),
+    "path": Flag("video file, folder of images, or image", show="(required)"),
+    "loop": Flag("start again after the last frame (else: end the service, exit 0)"),
+    "pixels_per_m": Flag("image scale, px/m (also [camera] pixels_per_m in rig.toml)"),
+    "noise_std": Flag("Gaussian noise, grey levels"),
+    "blur_px": Flag("Gaussian blur sigma, px"),
+    "seed": Flag("noise seed"),
+    "truth_timeout_s": Flag("stop rendering when sim/truth is older than this, s"),
 }
 
 
+def _settings_of(cls: type[CameraConfig], title: str) -> type:
+    """A settings class holding backend ``cls``'s config: its flags under ``title``,
+    its keys in rig.toml ``[camera]`` (which the estimator shares)."""
+    return dataclasses.make_dataclass(
+        f"{cls.__name__}Settings",
+        [("camera", cls, nested(cls, title=title, section="camera", strict=False, flags=_FLAGS))],
+        frozen=True,
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
-    """The camera service's flags (defaults None: 'not given', so rig.toml can fill in)."""
+    """The camera service's flags: each backend's config fields (a flag given wins
+    over rig.toml [camera])."""
     parser = argparse.ArgumentParser(
         prog="slipgrip run camera",
         description="Publish grey camera frames (Frame, mono8) on slipgrip/<rig>/camera/frame.",
     )
     add_common_args(parser)
     add_tuning_args(parser)
-    group = parser.add_argument_group("camera")
-    group.add_argument(
+    argument_group(parser, "camera").add_argument(
         "--source", choices=camera_backends(), default=None,
         help="where frames come from (default opencv)",
     )
-    group.add_argument("--fps", type=float, default=None, help="frame rate, frames/s (default 30)")
-    group.add_argument("--width", type=int, default=None, help="opencv/sim: image width, px (320)")
-    group.add_argument("--height", type=int, default=None, help="opencv/sim: image height, px (240)")
-
-    dev = parser.add_argument_group("opencv source")
-    dev.add_argument("--device", default=None, help="device index or path: 0, /dev/video0 (0)")
-    dev.add_argument(
-        "--latency-ms", type=float, default=None,
-        help="capture-to-read delay subtracted from the read time when the driver gives "
-        "no capture stamp, ms (0)",
-    )
-    dev.add_argument(
-        "--no-driver-stamp", action="store_const", const=False, default=None,
-        help="ignore the driver's capture stamp; stamp with read time - latency",
-    )
-    dev.add_argument("--fourcc", default=None, help="pixel format to ask for: MJPG, YUYV (device default)")
-    dev.add_argument(
-        "--open-timeout-s", type=float, default=None,
-        help="how long to wait for the device to open and for a frame, s (5)",
-    )
-
-    files = parser.add_argument_group("file source")
-    files.add_argument("--path", type=Path, default=None, help="video file, folder of images, or image")
-    files.add_argument(
-        "--loop", action="store_const", const=True, default=None,
-        help="start again after the last frame (default: end the service, exit 0)",
-    )
-
-    sim = parser.add_argument_group("sim source")
-    sim.add_argument(
-        "--pixels-per-m", type=float, default=None,
-        help="image scale, px/m (3500; also [camera] pixels_per_m in rig.toml)",
-    )
-    sim.add_argument("--noise-std", type=float, default=None, help="Gaussian noise, grey levels (2)")
-    sim.add_argument("--blur-px", type=float, default=None, help="Gaussian blur sigma, px (0.8)")
-    sim.add_argument("--seed", type=int, default=None, help="noise seed (0)")
-    sim.add_argument(
-        "--truth-timeout-s", type=float, default=None,
-        help="stop rendering when sim/truth is older than this, s (1)",
-    )
+    add_args(parser, _settings_of(CameraConfig, "camera"))
+    added = {e.dest for e in entries(_settings_of(CameraConfig, "camera"))}
+    for source in camera_backends():
+        settings = _settings_of(config_class(source), _SOURCE_GROUPS.get(source, f"{source} source"))
+        add_args(parser, settings, skip=tuple(added))
+        added |= {e.dest for e in entries(settings)}
     return parser
 
 
 def config_from_args(args: argparse.Namespace) -> CameraConfig:
     """The camera config of the parsed flags and ``args.config`` (rig.toml ``[camera]``).
     Raises ``ConfigError`` for a bad file, setting or a missing ``--path``."""
-    table: dict[str, Any] = {}
-    if getattr(args, "config", None):
-        raw = load_rig_toml(args.config).get("camera", {})
-        if not isinstance(raw, dict):
-            raise ConfigError(f"--config {args.config}: [camera] must be a table")
-        table = raw
+    toml = config_of(args)
+    table = table_of(toml, "camera")
     source = args.source or table.get("source", "opencv")
     cls = config_class(str(source))
-    flags = {_FIELD_OF_FLAG.get(k, k): v for k, v in vars(args).items() if v is not None}
-    names = {f.name for f in dataclasses.fields(cls)}
-    for dest in sorted(_SOURCE_FLAGS & set(vars(args))):
-        if getattr(args, dest) is not None and _FIELD_OF_FLAG.get(dest, dest) not in names:
+    settings = _settings_of(cls, "")
+    own = {e.dest for e in entries(settings)}
+    for dest in sorted(_every_dest() - own):
+        if settings_given(args, dest):
             logger.warning("--%s does not apply to --source %s; ignored", dest.replace("_", "-"), source)
-    values: dict[str, Any] = {}
-    for f in dataclasses.fields(cls):
-        if f.name in flags:
-            values[f.name] = flags[f.name]
-        elif f.name in table:
-            values[f.name] = table[f.name]
-    if "pixels_per_m" in names:
-        # the one camera setting the estimator shares: merged by common.config
-        values["pixels_per_m"] = rig_settings(args).vision.pixels_per_m
-    if source == "file":
-        if "path" not in values:
-            raise ConfigError("--source file needs --path (a video file, a folder of images or an image)")
-        values["path"] = Path(values["path"])
-    try:
-        config = cls(**values)
-    except TypeError as err:
-        raise ConfigError(f"camera settings: {err}") from err
+    if source == "file" and not (settings_given(args, "path") or "path" in table):
+        raise ConfigError("--source file needs --path (a video file, a folder of images or an image)")
+    config: CameraConfig = from_args(settings, args, toml).camera
+    if "pixels_per_m" in own:
+        # the one camera setting the estimator shares: checked as the estimator checks it
+        # (the same flag over the same key, so the same value)
+        rig_settings(args, toml)
     config.validate()
     return config
+
+
+def _every_dest() -> set[str]:
+    return {e.dest for source in camera_backends() for e in entries(_settings_of(config_class(source), ""))}
 
 
 def main(argv: list[str] | None = None) -> int:
