@@ -17,21 +17,24 @@ import signal
 import socket
 import sys
 import time
+from dataclasses import dataclass
 from types import FrameType
 from typing import Any
 
 from common import keys
-from common.config import add_rig_args, rig_settings
+from common.config import add_rig_args, config_of, rig_settings
 from common.errors import ConfigError
 from common.runtime import ZenohRuntime, enable_stack_dumps
+from common.settings import Flag, add_args, from_args, nested, setting
 from common.transport import add_common_args, zenoh_config_from_args
 from services.recorder.mcapio import (
-    DEFAULT_CHUNK_SIZE_BYTES,
     RecordingError,
     RecordingExistsError,
 )
 from services.recorder.recorder import (
+    IF_EXISTS_MODES,
     MEMORY_LOG_S,
+    OVERFLOW_MODES,
     SERVICE,
     MemoryTrace,
     Recorder,
@@ -45,6 +48,36 @@ log = logging.getLogger("services.recorder")
 # 1024, is half a second at that rate).
 QUEUE_SIZE = 16384
 MEMORY_TRACE_S = 60.0  # with PYTHONTRACEMALLOC set: log the growth this often
+#: the recorder's table in rig.toml
+SECTION = "recorder"
+
+
+def _command_line_recording() -> RecorderConfig:
+    """The command line's defaults of a recording, where they are not the library's
+    (which a lock-step simulation uses): fsync every second, never hold the service
+    thread back, never truncate an existing file."""
+    return RecorderConfig(path="", key_expr="", fsync_s=1.0, if_exists="rename", overflow="drop")
+
+
+@dataclass(frozen=True)
+class RecordSettings:
+    """``slipgrip record``'s settings (also rig.toml ``[recorder]``, keyed by the fields'
+    names) beside ``-o`` and ``--keys``."""
+
+    recording: RecorderConfig = nested(RecorderConfig, default_factory=_command_line_recording, flags={
+        "chunk_age_s": Flag("write a chunk once it holds data this old, s: what a kill can lose"),
+        "chunk_size_bytes": Flag("uncompressed size bound of a chunk"),
+        "fsync_s": Flag("fsync the file this often, s: what a crash of the machine can lose; each "
+                        "fsync also closes the chunk"),
+        "if_exists": Flag("when FILE.mcap exists: record to FILE.1.mcap, FILE.2.mcap, ... (rename: "
+                          "a restarted recorder keeps going), exit 2 (refuse), or truncate it "
+                          "(overwrite)", choices=IF_EXISTS_MODES),
+        "overflow": Flag("when the writer's backlog (256 MiB) is full: drop and count the message "
+                         "(drop: the service thread never waits) or wait for the writer",
+                         name="on-backlog", choices=OVERFLOW_MODES),
+    })
+    duration_s: float | None = setting(
+        None, "stop by itself after this many seconds; none: at SIGINT/SIGTERM")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -56,35 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--keys", default=None, metavar="EXPR",
         help="zenoh key expression to record (default slipgrip/<rig>/**)",
     )
-    parser.add_argument(
-        "--chunk-age-s", type=float, default=0.5,
-        help="write a chunk once it holds data this old (s, default %(default)s): "
-        "what a kill can lose",
-    )
-    parser.add_argument(
-        "--chunk-size-bytes", type=int, default=DEFAULT_CHUNK_SIZE_BYTES,
-        help="uncompressed size bound of a chunk (default %(default)s)",
-    )
-    parser.add_argument(
-        "--fsync-s", type=float, default=1.0,
-        help="fsync the file this often (s, default %(default)s): what a crash of the "
-        "machine can lose; each fsync also closes the chunk",
-    )
-    parser.add_argument(
-        "--if-exists", choices=("rename", "refuse", "overwrite"), default="rename",
-        help="when FILE.mcap exists: record to FILE.1.mcap, FILE.2.mcap, ... (rename, "
-        "the default: a restarted recorder keeps going), exit 2 (refuse), or truncate "
-        "it (overwrite)",
-    )
-    parser.add_argument(
-        "--on-backlog", choices=("drop", "wait"), default="drop",
-        help="when the writer's backlog (256 MiB) is full: drop and count the message "
-        "(drop, the default: the service thread never waits) or wait for the writer",
-    )
-    parser.add_argument(
-        "--duration-s", type=float, default=None,
-        help="stop by itself after this many seconds (default: until SIGINT/SIGTERM)",
-    )
+    add_args(parser, RecordSettings)
     add_common_args(parser)
     add_rig_args(parser)
     return parser
@@ -133,15 +138,10 @@ def main(argv: list[str]) -> int:
     )
     try:
         key_expr = args.keys or f"{keys.prefix(args.rig)}/**"
-        config = RecorderConfig(
-            path=args.output,
-            key_expr=key_expr,
-            chunk_size_bytes=args.chunk_size_bytes,
-            chunk_age_s=args.chunk_age_s,
+        settings = from_args(RecordSettings, args, config_of(args), section=SECTION)
+        config = dataclasses.replace(
+            settings.recording, path=args.output, key_expr=key_expr,
             metadata=file_metadata(args, argv, key_expr),
-            fsync_s=args.fsync_s,
-            if_exists=args.if_exists,
-            overflow=args.on_backlog,
         )
         zconf = zenoh_config_from_args(args)
     except (ConfigError, ValueError) as err:
@@ -155,7 +155,7 @@ def main(argv: list[str]) -> int:
     except RecordingError as err:
         log.error("record: %s", err)
         return 1
-    return run(recorder, args.rig, zconf, duration_s=args.duration_s)
+    return run(recorder, args.rig, zconf, duration_s=settings.duration_s)
 
 
 def run(recorder: Recorder, rig: str, zconf: Any, *, duration_s: float | None = None) -> int:
