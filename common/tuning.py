@@ -42,6 +42,7 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 
 from common.errors import ConfigError
+from common.settings import Flag, add_args, nested
 
 log = logging.getLogger(__name__)
 
@@ -86,20 +87,30 @@ def parse_cpu_list(text: str) -> frozenset[int]:
     return frozenset(cpus)
 
 
+@dataclass(frozen=True)
+class _TuningFlags:
+    """The tuning flags: TuningSettings' fields (``--cpu-affinity`` kept as its text,
+    which :func:`tuning_settings` parses)."""
+
+    tuning: TuningSettings = nested(TuningSettings, title="real-time tuning (Linux; off by default)", flags={
+        "cpu_dma_latency_us": Flag(
+            "hold a PM QoS request keeping the CPUs out of idle states slower to wake than this, "
+            "while the service runs (0: they poll); system-wide, costs power; needs root or write "
+            "access to /dev/cpu_dma_latency", metavar="US", show="off"),
+        "rt_priority": Flag(
+            "run the service's threads (its own and zenoh's) under SCHED_FIFO at priority N "
+            "(1..99); needs root, CAP_SYS_NICE or an rtprio limit", metavar="N", show="off"),
+        "cpu_affinity": Flag(
+            "run the service's threads (its own and zenoh's) on these CPUs only, a CPU list such "
+            "as 1 or 0,2-3 (give the estimator a CPU of its own)", parse=str, metavar="CPUS",
+            show="off"),
+    })
+
+
 def add_tuning_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add ``--cpu-dma-latency-us``, ``--rt-priority`` and ``--cpu-affinity`` (see the
     module docstring)."""
-    g = parser.add_argument_group("real-time tuning (Linux; off by default)")
-    g.add_argument("--cpu-dma-latency-us", type=int, default=None, metavar="US",
-                   help="hold a PM QoS request keeping the CPUs out of idle states slower to wake "
-                        "than this, while the service runs (0: they poll); system-wide, costs power; "
-                        "needs root or write access to /dev/cpu_dma_latency")
-    g.add_argument("--rt-priority", type=int, default=None, metavar="N",
-                   help="run the service's threads (its own and zenoh's) under SCHED_FIFO at "
-                        "priority N (1..99); needs root, CAP_SYS_NICE or an rtprio limit")
-    g.add_argument("--cpu-affinity", type=str, default=None, metavar="CPUS",
-                   help="run the service's threads (its own and zenoh's) on these CPUs only, a "
-                        "CPU list such as 1 or 0,2-3 (give the estimator a CPU of its own)")
+    add_args(parser, _TuningFlags)
     return parser
 
 
