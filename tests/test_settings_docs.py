@@ -27,6 +27,9 @@ SERVICES: dict[str, tuple[str, str, str]] = {
 # flags a README leaves to another's table: the recorder's finger and camera flags
 # are the estimator's
 ELSEWHERE = {"recorder": ("services/estimator/README.md", "Flags")}
+# the real-time tuning flags every service takes are in one table of docs/running.md,
+# whose second column names the services: there, each is opt-in ("off")
+TUNING = ("docs/running.md", "Latency tuning")
 
 _ROW = re.compile(r"^\|\s*(`-[^|]*)\|\s*([^|]*(?:\\\|[^|]*)*)\|")
 
@@ -72,6 +75,8 @@ def test_the_flag_table_has_every_declared_flag_with_its_default(service: str) -
         other, other_heading = ELSEWHERE[service]
         documented = readme_flags(ROOT / other, other_heading) | documented
     declared = flag_defaults(_parser(module))
+    tuning = (set(readme_flags(ROOT / TUNING[0], TUNING[1])) & set(declared)) - set(documented)
+    assert all(declared.pop(f) == "off" for f in tuning), f"{module}: a tuning flag on by default"
     missing = sorted(set(declared) - set(documented))
     assert not missing, f"{readme}: flags not in the table: {missing}"
     wrong = {f: (documented[f], shown) for f, shown in declared.items() if not _agrees(documented[f], shown)}
