@@ -82,6 +82,6 @@ def test_sigusr2_writes_every_threads_stack_to_the_log_and_the_service_runs_on(
     wait_until(lambda: "Current thread" in proc.output() or "Thread 0x" in proc.output(), 5.0,
                what="the stack dump in the log")
     out = proc.output()
-    assert "in run" in out and "common/runtime.py" in out, out  # the service thread, in its loop
+    assert "in run" in out and "common/runtime/zenoh.py" in out, out  # the service thread, in its loop
     assert proc.alive
     assert proc.stop(signal.SIGINT) == 0, proc.output()
