@@ -39,7 +39,7 @@ from common.canbus import LoopbackCanBus
 from common.errors import SlipgripError
 from common.messages import Estop, MotorState, SimTruth, decode, encode
 from common.runtime import MSGPACK, query
-from services.launcher import ProcessGroup
+from services.launcher.group import ProcessGroup
 from services.sim.progress import Progress
 from services.sim.scenario_config import Scenario
 

@@ -108,7 +108,8 @@ def test_the_router_does_not_take_a_port_someone_else_listens_on(
         squatter.listen()
         taken = squatter.getsockname()[1]
         ports = iter([taken, taken, taken])
-        monkeypatch.setattr(launcher, "free_loopback_port", lambda: next(ports))
+        # services.launcher.group is where start_router looks it up
+        monkeypatch.setattr(launcher.group, "free_loopback_port", lambda: next(ports))
         with ProcessGroup(rig=rig_name, log_dir=tmp_path) as group, pytest.raises(ServiceStartError) as info:
             group.start_router()
         assert group.names == []  # the failed routers are stopped and forgotten
