@@ -46,7 +46,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, TypedDict, Unpack
 
 import cv2
 import numpy as np
@@ -442,6 +442,19 @@ def load_image(path: str, what: str = "image", grey: bool = False) -> np.ndarray
     return image
 
 
+class AnalysisOptions(TypedDict, total=False):
+    """The keyword arguments of ``analyze_contact`` that ``Template.from_frames`` takes
+    too (their defaults and meaning: ``analyze_contact``)."""
+
+    threshold: Threshold
+    method: Method
+    median_ksize: int
+    edge_band_px: int
+    min_contrast: float
+    min_contact_area_px: int
+    min_dot_area_px: int
+
+
 def analyze_contact(
     image: np.ndarray,
     threshold: Literal["auto"] | int = "auto",
@@ -452,6 +465,7 @@ def analyze_contact(
     min_contrast: float = 30.0,
     min_contact_area_px: int = 50,
     min_dot_area_px: int = 3,
+    grey_levels: np.ndarray | None = None,
 ) -> ContactMeasurement:
     """Measure the contact, its quadrant imbalance and the dot in one camera image.
 
@@ -471,6 +485,9 @@ def analyze_contact(
         min_contact_area_px: smallest bright region that counts as a contact, px^2.
         min_dot_area_px: smallest hole (after the median) that counts as a dot, px^2;
             smaller holes are filled in as contact.
+        grey_levels: the grey levels the sub-pixel method reads, float or uint8, of
+            ``image``'s shape (``Template.from_frames``: the mean of the frames, of
+            which ``image`` is the rounding); None: ``image``'s own.
 
     Returns:
         ContactMeasurement.
@@ -479,13 +496,15 @@ def analyze_contact(
         ContactImageError: reason "bad_image" (not a non-empty uint8 mono8/BGR
             array), "no_contact", "contact_at_border", "no_dot", "several_dots"
             or "dot_outside_contact" (the dot cuts the contact's edge).
-        ValueError: an argument out of range.
+        ValueError: an argument out of range, or ``grey_levels`` not of the image's shape.
     """
     _check_args(threshold, method, median_ksize, edge_band_px)
     grey = _to_grey(image)
+    if grey_levels is not None and grey_levels.shape != grey.shape:
+        raise ValueError(f"grey_levels of shape {grey_levels.shape}: must be the image's, {grey.shape}")
     return _analyze(
         grey,
-        grey,
+        grey if grey_levels is None else grey_levels,
         threshold,
         method,
         median_ksize,
@@ -515,29 +534,17 @@ class Template:
     n_frames: int
 
     @classmethod
-    def from_frames(
-        cls,
-        frames: Iterable[np.ndarray],
-        threshold: Literal["auto"] | int = "auto",
-        method: Method = "subpixel",
-        median_ksize: int = 5,
-        *,
-        edge_band_px: int = 3,
-        min_contrast: float = 30.0,
-        min_contact_area_px: int = 50,
-        min_dot_area_px: int = 3,
-    ) -> Template:
+    def from_frames(cls, frames: Iterable[np.ndarray], **analysis: Unpack[AnalysisOptions]) -> Template:
         """Average neutral frames (all of one shape) and analyse the mean.
 
-        The arguments after ``frames`` are those of ``analyze_contact``; use the
-        same ones for the targets.
+        The keyword arguments after ``frames`` are those of ``analyze_contact``, with
+        its defaults; use the same ones for the targets.
 
         Raises:
             ContactImageError: "bad_image" (no frames, frames of different
                 shapes, not uint8), or any reason ``analyze_contact`` raises.
             ValueError: an argument out of range.
         """
-        _check_args(threshold, method, median_ksize, edge_band_px)
         acc: np.ndarray | None = None
         n = 0
         for frame in frames:
@@ -554,17 +561,7 @@ class Template:
             raise ContactImageError("bad_image", "no frames to build a template from")
         mean = (acc / n).astype(np.float32)
         seg = np.clip(np.rint(mean), 0, 255).astype(np.uint8)
-        measurement = _analyze(
-            seg,
-            mean,
-            threshold,
-            method,
-            median_ksize,
-            edge_band_px,
-            min_contrast,
-            min_contact_area_px,
-            min_dot_area_px,
-        )
+        measurement = analyze_contact(seg, grey_levels=mean, **analysis)
         log.debug("template from %s frames: %s", n, measurement)
         return cls(measurement=measurement, image=mean, n_frames=n)
 

@@ -296,6 +296,23 @@ def test_template_errors() -> None:
         binary.eccentricity(analyze_contact(render_contact(radius_px=40.0)))
 
 
+def test_template_is_the_analysis_of_the_rounded_mean_with_its_grey_levels() -> None:
+    """from_frames passes its options to analyze_contact (one list of them, one set of
+    defaults): the template is analyze_contact of the rounded mean, reading the mean's
+    grey levels."""
+    frames = [render_contact(radius_px=42.0, dot_px=DOT, noise_sigma=3.0, rng=seed) for seed in range(5)]
+    mean = np.mean(np.stack(frames).astype(np.float64), axis=0).astype(np.float32)
+    seg = np.clip(np.rint(mean), 0, 255).astype(np.uint8)
+    for options in ({}, {"method": "binary", "threshold": 110}, {"median_ksize": 3, "edge_band_px": 2}):
+        tmpl = Template.from_frames(frames, **options)
+        assert tmpl.measurement == analyze_contact(seg, grey_levels=mean, **options)
+    assert analyze_contact(seg, grey_levels=mean) != analyze_contact(seg)  # the mean's levels count
+    with pytest.raises(ValueError, match="grey_levels"):
+        analyze_contact(seg, grey_levels=mean[:-1])
+    with pytest.raises(ValueError):
+        Template.from_frames(frames, median_ksize=4)
+
+
 def test_contact_larger_than_its_coarse_location_is_redone_on_the_whole_image(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
