@@ -50,6 +50,21 @@ def _neutral_template(
     return Template.from_frames(frames, method=method)  # type: ignore[arg-type]
 
 
+def _offset_image(
+    radius_px: float, dot: tuple[float, float], delta_px: float, rng: np.random.Generator
+) -> np.ndarray:
+    """A noisy contact image, the contact offset from the dot by ``delta_px`` in a
+    direction drawn from ``rng`` (then the noise, from the same ``rng``)."""
+    theta = rng.uniform(0, 2 * math.pi)
+    return render_contact(
+        radius_px=radius_px,
+        dot_px=dot,
+        offset_px=(delta_px * math.cos(theta), delta_px * math.sin(theta)),
+        noise_sigma=NOISE_SIGMA,
+        rng=rng,
+    )
+
+
 def displacement_table() -> dict[str, dict[float, list[float]]]:
     """|delta_hat - delta| in px per method and per delta/a."""
     rng = np.random.default_rng(SEED)
@@ -62,15 +77,8 @@ def displacement_table() -> dict[str, dict[float, list[float]]]:
         dot = (159.5 + rng.uniform(-3, 3), 119.5 + rng.uniform(-3, 3))
         templates = {m: _neutral_template(a, dot, m, rng) for m in METHODS}
         for ratio in ratios:
-            theta = rng.uniform(0, 2 * math.pi)
             delta = ratio * a
-            img = render_contact(
-                radius_px=a,
-                dot_px=dot,
-                offset_px=(delta * math.cos(theta), delta * math.sin(theta)),
-                noise_sigma=NOISE_SIGMA,
-                rng=rng,
-            )
+            img = _offset_image(a, dot, delta, rng)
             for m in METHODS:
                 meas = analyze_contact(img, method=m)  # type: ignore[arg-type]
                 ex, ey = eccentricity(meas, templates[m].measurement)
@@ -116,14 +124,7 @@ def phi_table(scale: Scale) -> dict[tuple[str, float, float], tuple[list[float],
             for phi in PHIS:
                 f_l = phi * mu * f_g
                 delta_px = physics.displacement_m(phi, mu, f_g, FINGER) * scale.pixels_per_m
-                theta = rng.uniform(0, 2 * math.pi)
-                img = render_contact(
-                    radius_px=a_px,
-                    dot_px=dot,
-                    offset_px=(delta_px * math.cos(theta), delta_px * math.sin(theta)),
-                    noise_sigma=NOISE_SIGMA,
-                    rng=rng,
-                )
+                img = _offset_image(a_px, dot, delta_px, rng)
                 for m in METHODS:
                     meas = analyze_contact(img, method=m)  # type: ignore[arg-type]
                     ex, ey = templates[m].eccentricity(meas)

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
 import struct
 import sys
 import threading
@@ -47,8 +46,9 @@ import zenoh
 from bench import results
 from bench.pacing import paced
 from bench.proc_cpu import CpuSampler
+from bench.processes import start_router
 from common.transport import free_loopback_port, zenoh_config
-from tests.conftest import ProcessManager, ServiceProcess, wait_until
+from tests.conftest import ProcessManager, wait_until
 
 SIZES = ((320, 240), (640, 480), (1280, 960))
 MODES = ("tcp", "default", "shm")
@@ -136,19 +136,6 @@ def main(argv: list[str]) -> int:
 # ---------------------------------------------------------------------------- the benchmark
 
 
-def _start_router(manager: ProcessManager, endpoint: str) -> ServiceProcess:
-    router = manager.python("-m", "common.transport", "--listen", endpoint, "--log-level", "WARNING", name="router")
-    port = int(endpoint.rsplit(":", 1)[1])
-
-    def accepting() -> bool:
-        assert router.alive, router.output()
-        with socket.socket() as sock:
-            return sock.connect_ex(("127.0.0.1", port)) == 0
-
-    wait_until(accepting, 20.0, 0.05, what="the router listening")
-    return router
-
-
 def measure(manager: ProcessManager, tmp: Path, mode: str, width: int, height: int, route: str = "peer",
             count: int = COUNT, fps: float = FPS) -> dict[str, Any]:
     """One run: the figures of ``mode`` at ``width`` x ``height`` on ``route`` (see the
@@ -158,7 +145,7 @@ def measure(manager: ProcessManager, tmp: Path, mode: str, width: int, height: i
     out = tmp / f"shm-{mode}-{route}-{width}x{height}-{uuid.uuid4().hex[:6]}.txt"
     common = ["--mode", mode, "--width", str(width), "--height", str(height), "--fps", str(fps),
               "--count", str(count), "--key", key]
-    router = _start_router(manager, endpoint) if route == "router" else None
+    router = start_router(manager, endpoint) if route == "router" else None
     sub_end = ["--connect", endpoint] if router else ["--listen", endpoint]
     with CpuSampler([router.pid] if router else []) as sampler:
         sub = manager.python(__file__, "sub", *common, *sub_end, "--out", str(out), name="shm-sub")

@@ -31,7 +31,6 @@ import contextlib
 import math
 import os
 import signal
-import socket
 import sys
 import time
 import uuid
@@ -44,6 +43,7 @@ import zenoh
 
 from bench import results
 from bench.proc_cpu import CpuSampler
+from bench.processes import alive_services, start_router
 from common import keys
 from common.messages import Frame, SlipEstimate, decode, encode
 from common.physics import contact_radius_m, displacement_m
@@ -143,27 +143,14 @@ def analysis_ms(scale: int, frames: int = ANALYSIS_FRAMES) -> tuple[float, float
     return float(np.median(arr)), float(np.percentile(arr, 99)), float(np.median(cpu)) / 1e6
 
 
-def _router(manager: ProcessManager) -> tuple[str, object]:
-    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-    router = manager.python("-m", "common.transport", "--listen", endpoint, "--log-level", "WARNING", name="router")
-    port = int(endpoint.rsplit(":", 1)[1])
-
-    def accepting() -> bool:
-        assert router.alive, router.output()
-        with socket.socket() as sock:
-            return sock.connect_ex(("127.0.0.1", port)) == 0
-
-    wait_until(accepting, 20.0, 0.05, what="the router listening")
-    return endpoint, router
-
-
 def estimator_steps(manager: ProcessManager, tmp: Path, scale: int, rates: tuple[float, ...] = RATES_HZ,
                     step_s: float = STEP_S) -> dict[str, object]:
     """The estimator process at ``scale`` through the steps of ``rates``: per step the
     frames sent and answered, the estimate latency, kept or not; the estimator's CPU
     per frame at the first step's rate."""
     rig = f"g{uuid.uuid4().hex[:10]}"
-    endpoint, router = _router(manager)
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    router = start_router(manager, endpoint)
     estimates: list[tuple[int, bytes]] = []
     common = ["--rig", rig, "--connect", endpoint, "--log-level", "WARNING"]
     with zenoh.open(loopback_config(connect=[endpoint])) as session:
@@ -174,14 +161,7 @@ def estimator_steps(manager: ProcessManager, tmp: Path, scale: int, rates: tuple
         wrench = manager.python("-m", "tests.services.pipeline.wrench_publisher", *common, "--rate-hz", "500",
                                 "--constant-scene-s", str(LOADED_K / case.FPS), name="wrench")
 
-        def alive() -> set[str]:
-            got = set()
-            for r in session.liveliness().get(f"{keys.prefix(rig)}/{keys.ALIVE}/*", timeout=1.0):
-                if r.ok is not None:
-                    got.add(str(r.ok.key_expr).rsplit("/", 1)[-1])
-            return got
-
-        wait_until(lambda: {"estimator", "wrench_publisher"} <= alive(), 30.0, 0.1, what="estimator alive")
+        wait_until(lambda: {"estimator", "wrench_publisher"} <= alive_services(session, rig), 30.0, 0.1, what="estimator alive")
         with CpuSampler([estimator.pid]) as sampler:
             frames = manager.python(__file__, "frames", *common, "--scale", str(scale),
                                     "--rates", ",".join(f"{r:g}" for r in rates), "--step-s", str(step_s),
@@ -199,7 +179,7 @@ def estimator_steps(manager: ProcessManager, tmp: Path, scale: int, rates: tuple
 
         wait_until(settled, 60.0, 0.1, what="the estimates of the last step")
         for p in (estimator, wrench, router):
-            assert p.stop(signal.SIGINT) == 0, p.output()  # type: ignore[attr-defined]
+            assert p.stop(signal.SIGINT) == 0, p.output()
         sub.undeclare()
     answered: dict[int, tuple[int, int]] = {}  # frame seq -> (stamp, received)
     for recv_ns, payload in estimates:

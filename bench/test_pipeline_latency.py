@@ -73,6 +73,7 @@ from bench import results
 from bench.dora.dataflow import dora_cli, dora_env, write_dataflow
 from bench.pacing import paced
 from bench.proc_cpu import CpuSampler
+from bench.processes import alive_services, start_router
 from common import keys
 from common.messages import CurrentCommand, Frame, SlipEstimate, decode, encode
 from common.transport import add_common_args, zenoh_config, zenoh_config_from_args
@@ -284,13 +285,6 @@ def _pipeline(manager: ProcessManager, endpoint: str, fps: float, wrench_hz: flo
     def on_cmd(sample: zenoh.Sample) -> None:
         commands_raw.append((time.time_ns(), sample.payload.to_bytes()))
 
-    def alive() -> set[str]:
-        got = set()
-        for r in session.liveliness().get(f"{keys.prefix(rig)}/{keys.ALIVE}/*", timeout=1.0):
-            if r.ok is not None:
-                got.add(str(r.ok.key_expr).rsplit("/", 1)[-1])
-        return got
-
     common = ["--rig", rig, "--connect", endpoint, "--log-level", "WARNING"]
     env = {"XDG_STATE_HOME": str(tmp)}  # the estimator's template store: not the user's
     published_log = tmp / f"published-{rig}.txt"
@@ -306,7 +300,7 @@ def _pipeline(manager: ProcessManager, endpoint: str, fps: float, wrench_hz: flo
                                 *SOURCE_FLAGS[config], name="wrench")]
         for p in procs:
             sampler.add(p.pid)
-        wait_until(lambda: {"estimator", "controller", "wrench_publisher"} <= alive(), 30.0, 0.1,
+        wait_until(lambda: {"estimator", "controller", "wrench_publisher"} <= alive_services(session, rig), 30.0, 0.1,
                    what="services alive")
         frames = _publisher(manager, "frames", rig, endpoint, fps, count, config)
         sampler.add(frames.pid)
@@ -351,22 +345,6 @@ def _dora(manager: ProcessManager, fps: float, wrench_hz: float, tmp: Path) -> _
     return run
 
 
-def _router(manager: ProcessManager, endpoint: str) -> object:
-    """A zenoh router process on ``endpoint``, as ``slipgrip up`` starts one."""
-    router = manager.python("-m", "common.transport", "--listen", endpoint, "--log-level", "WARNING", name="router")
-
-    def accepting() -> bool:
-        import socket
-
-        assert router.alive, router.output()
-        host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
-        with socket.socket() as sock:
-            return sock.connect_ex((host, int(port))) == 0
-
-    wait_until(accepting, 20.0, 0.05, what="the router listening")
-    return router
-
-
 def _figures(run: _Run, fps: float) -> dict[str, object]:
     u50, u99 = _p50_p99_ms(run.published)
     r50, r99 = _p50_p99_ms(run.received)
@@ -386,7 +364,7 @@ def test_frame_to_command_latency(tmp_path: Path) -> None:
     with_dora = dora_cli() is not None
     rows = []
     try:
-        router = _router(manager, endpoint)
+        router = start_router(manager, endpoint)
         for config in configs:
             for fps in FPS:
                 with contextlib.ExitStack() as tuning:
@@ -394,7 +372,7 @@ def test_frame_to_command_latency(tmp_path: Path) -> None:
                         tuning.enter_context(CpuLatencyRequest(0))  # the bare floor, tuned alike
                     bare = _bare(manager, endpoint, fps, config)
                 for wrench_hz in WRENCH_HZ:
-                    with CpuSampler([router.pid]) as sampler:  # type: ignore[attr-defined]
+                    with CpuSampler([router.pid]) as sampler:
                         run = _pipeline(manager, endpoint, fps, wrench_hz, config, tmp_path, sampler)
                     peer = _dora(manager, fps, wrench_hz, tmp_path) if config == "default" and with_dora else None
                     rows.append((config, fps, wrench_hz, bare, run, peer))

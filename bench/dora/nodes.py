@@ -38,6 +38,7 @@ from bench.dora.runtime import DoraRuntime, as_array, frame_metadata  # noqa: E4
 from bench.pacing import paced  # noqa: E402
 from common import keys  # noqa: E402
 from common.messages import Wrench, encode  # noqa: E402
+from common.runtime import Service  # noqa: E402
 from tests.services.pipeline import case  # noqa: E402
 
 RIG = "dora"
@@ -96,6 +97,17 @@ def wrench(args: argparse.Namespace) -> None:
         time.sleep(wait_ns / 1e9)
 
 
+def _serve(service: Service, node: Node, rt: DoraRuntime) -> None:
+    """Attach ``service`` to ``rt``, tell the dataflow this node is ready, run it until
+    its inputs end, and close the service (also after an error)."""
+    service.attach(rt)
+    node.send_output("ready", pa.array([1], type=pa.uint8()))
+    try:
+        rt.run()
+    finally:
+        service.close()
+
+
 def estimator(args: argparse.Namespace) -> None:
     from common.config import rig_settings
     from services.estimator.__main__ import build_parser
@@ -106,12 +118,7 @@ def estimator(args: argparse.Namespace) -> None:
     node = Node()
     rt = DoraRuntime(node, "estimator", RIG, inputs={"frame": keys.FRAME, "wrench": keys.WRENCH},
                      outputs={keys.SLIP: "slip"})
-    service.attach(rt)
-    node.send_output("ready", pa.array([1], type=pa.uint8()))
-    try:
-        rt.run()
-    finally:
-        service.close()
+    _serve(service, node, rt)
 
 
 def controller(args: argparse.Namespace) -> None:
@@ -124,12 +131,9 @@ def controller(args: argparse.Namespace) -> None:
     rt = DoraRuntime(node, "controller", RIG, inputs={"slip": keys.SLIP, "wrench": keys.WRENCH},
                      outputs={keys.CURRENT_CMD: "current_cmd", keys.GRIP: "grip"},
                      probe_key=keys.CURRENT_CMD)
-    service.attach(rt)
-    node.send_output("ready", pa.array([1], type=pa.uint8()))
     try:
-        rt.run()
+        _serve(service, node, rt)
     finally:
-        service.close()
         rt.write_probe(args.probe_out)
 
 
