@@ -124,3 +124,64 @@ def test_error_by_band_on_the_ramp(tmp_path: Path) -> None:
         lines.append(f"| {lo:.1f}-{lo + 0.1:.1f} | " + " | ".join(cells) + " |")
     print("\nopen-loop ramp (8 N, mu 0.5, 0 -> 3.8 N): estimation error by band of true phi\n"
           + "\n".join(lines))
+
+
+def _noisy_hold(mu: float, load_n: float, noise_n: float, grip_follows: bool, seed: int = 1,
+                seconds: float = 8.0) -> tuple[float, float, str, float, float]:
+    """The history estimator alone (common.history_estimation) on the residual-load hold:
+    a memoryless (Cattaneo-Mindlin) truth carrying ``load_n``, the template registered
+    under it at 8 N, the grip then lowered to the feed-forward's start-up floor
+    8 (0.5 - f_l) / 0.45 N, through the rig's 30 ms slider lag, for ``seconds``. The
+    force sensor's samples (500 Hz, ``noise_n`` a sample on f_l and f_n) drive the bank
+    between frames (25 fps), as the estimator service's path does; the camera's noise
+    is 0.005 px. ``grip_follows``: the floor is taken from each noisy load sample (the
+    controller's on_load), else from the true load. Returns (mu_hat, phi_std / phi,
+    family, memory's and cattaneo's best score minus the other's)."""
+    from common.history_estimation import FAMILIES, HistoryEstimator
+    from common.mdr import cattaneo_displacement_m
+    from common.physics import Finger, contact_radius_m, eccentricity_of_offset
+
+    finger, ppm, noise_px, fps, rate_hz = Finger(), 3500.0, 0.005, 25.0, 500.0
+    rng = np.random.default_rng(seed)
+    est = HistoryEstimator(finger)
+    grip = command = 8.0
+    a0 = contact_radius_m(grip, finger)
+    est.register(a0, load_n)
+    e0 = eccentricity_of_offset(cattaneo_displacement_m(load_n, mu, a0, finger) / a0)
+    lag = (1.0 / rate_hz) / (0.03 + 1.0 / rate_hz)
+    last_a, last_fn = a0, grip
+    r = None
+    for i in range(1, int(seconds * fps)):
+        path = []
+        for _ in range(int(rate_hz / fps)):
+            noise = float(rng.normal(0.0, noise_n))
+            floor = 8.0 * (0.5 - (load_n + (noise if grip_follows else 0.0))) / 0.45
+            command = max(floor, command - 50.0 / rate_hz)  # the release rate limit
+            grip += lag * (command - grip)
+            f_n = grip + float(rng.normal(0.0, noise_n))
+            path.append((last_a * (f_n / last_fn) ** (1.0 / 3.0), load_n + noise))
+        a = contact_radius_m(grip, finger)
+        delta = cattaneo_displacement_m(load_n, mu, a, finger)
+        e = eccentricity_of_offset(delta / a) - e0 + rng.normal(0.0, noise_px / (ppm * a) * 4 / math.pi)
+        r = est.update(i / fps, a, path[-1][1], e, noise_px / ppm, 0.003, path[:-1])
+        last_a, last_fn = a, grip + float(rng.normal(0.0, noise_n))
+    assert r is not None
+    best = (est.score + est._prior).min(axis=1)
+    return (r.mu_hat, r.phi_std / r.phi, r.model, float(best[FAMILIES.index("memory")]),
+            float(best[FAMILIES.index("cattaneo")]))
+
+
+def test_a_noisy_load_under_a_standing_residual_load() -> None:
+    """Why the hold under a residual load reads mu high (the table above, mu 0.8 and
+    0.3 N): the estimator alone, the closed loop's grip replayed, three seeds each."""
+    lines = ["| load noise [mN] | grip follows the noisy load | mu_hat (3 seeds) | phi_std / phi | family | "
+             "memory - cattaneo best score |", "| --- | --- | --- | --- | --- | --- |"]
+    for noise_mn in (0.0, 2.0, 5.0):
+        for follows in (False, True):
+            runs = [_noisy_hold(0.8, 0.3, noise_mn * 1e-3, follows, seed=s) for s in (1, 2, 3)]
+            lines.append(f"| {noise_mn:.0f} | {'yes' if follows else 'no'} | "
+                         + ", ".join(f"{r[0]:.3f}" for r in runs) + f" | {runs[0][1]:.2f} | "
+                         + ", ".join(r[2] for r in runs) + " | "
+                         + ", ".join(f"{r[3] - r[4]:+.1f}" for r in runs) + " |")
+            print(lines[-1], flush=True)
+    print("\nthe hold at 0.3 N, mu 0.8, the estimator alone\n" + "\n".join(lines))

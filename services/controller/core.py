@@ -6,7 +6,9 @@ lowered on bad data); before the first valid estimate the start-up grip is
 commanded; the current is clamped to the drive's limit. With ``own_grip_guard``
 (for the per-frame inversion, whose reading of a contact with memory rises with
 the grip), at a steady load a phi that rose only because the grip rose is bounded
-to what physics allows (common.control.OwnGripGuard).
+to what physics allows (common.control.OwnGripGuard). The feed-forward reads mu at
+phi + ``mu_confidence_sigmas`` phi_std, so the grip it sets holds phi's upper
+confidence bound, not its estimate, at phi_d.
 """
 
 from __future__ import annotations
@@ -46,6 +48,11 @@ HANDOVER_LOAD_N = 0.5
 #: below this phi the friction estimate f_l / (phi f_n) is too ill-conditioned to use
 MIN_PHI_FOR_FRICTION = 0.05
 
+#: feedforward: mu is read at the phi this many of the estimate's own sigmas (phi_std)
+#: above the estimate (a one-sided 84 % bound at 1), so the grip puts phi's upper bound,
+#: not its middle, at phi_d: an uncertain estimate holds more grip, a sharp one the same
+MU_CONFIDENCE_SIGMAS = 1.0
+
 
 class GripController:
     """Steps the grip law on valid, fresh estimates and holds otherwise."""
@@ -63,6 +70,7 @@ class GripController:
         load_rate_filter_s: float = 0.02,
         reflex_gain: float = 0.5,
         own_grip_guard: bool = False,
+        mu_confidence_sigmas: float = MU_CONFIDENCE_SIGMAS,
     ) -> None:
         if not settings.min_grip_force_n <= initial_grip_force_n <= settings.max_grip_force_n:
             raise ConfigError(
@@ -81,6 +89,11 @@ class GripController:
             raise ConfigError(f"load_rate_filter_s = {load_rate_filter_s!r}: must be in (0, 1] s")
         if not 0 <= reflex_gain <= 5:
             raise ConfigError(f"reflex_gain = {reflex_gain!r}: must be in [0, 5] (0: no reflex)")
+        if not (math.isfinite(mu_confidence_sigmas) and 0 <= mu_confidence_sigmas <= 5):
+            raise ConfigError(
+                f"mu_confidence_sigmas = {mu_confidence_sigmas!r}: must be in [0, 5] (0: mu at the estimate itself)"
+            )
+        self.mu_confidence_sigmas = mu_confidence_sigmas
         self.reflex_gain = reflex_gain
         self.reflexes = 0
         self.settings = settings
@@ -142,7 +155,13 @@ class GripController:
             phi = self.guard.phi(phi, tangential_force_n, f_n)
         s = self.settings
         if s.law == "feedforward":
-            mu_measured = friction_estimate(tangential_force_n, phi, f_n)
+            # mu at its lower confidence bound: the phi the estimate allows at
+            # mu_confidence_sigmas above it. Where phi is poorly observable (a standing
+            # small load, phi ~0.1) the history estimate's phi_std is a fifth of phi and
+            # more, and the grip the load then ramps onto is the one that bound holds;
+            # the weight stays the estimate's own, (phi / phi_std)^2.
+            phi_upper = self._upper_phi(phi, phi_std)
+            mu_measured = friction_estimate(tangential_force_n, phi_upper, f_n)
             if mu_measured is not None and phi >= MIN_PHI_FOR_FRICTION:
                 self.mu_hat = self.friction.update(mu_measured, phi, phi_std)
             elif self.friction.mu_hat is not None and self._feedforward_governs(tangential_force_n):
@@ -154,7 +173,7 @@ class GripController:
                 # would otherwise grow every frame (nothing it moves answers) and let go
                 # of the object once the load grows past the floor.
                 beta = self.friction.beta
-                self.friction.scale(1.0 + beta * (s.phi_target - max(phi, 0.0)) / s.phi_target)
+                self.friction.scale(1.0 + beta * (s.phi_target - max(phi_upper, 0.0)) / s.phi_target)
                 self.mu_hat = self.friction.mu_hat
             load = self.load_n if self.load_n is not None else tangential_force_n
             target = self._feedforward_target_n(load)
@@ -164,6 +183,13 @@ class GripController:
             self.mu_hat = friction_estimate(tangential_force_n, phi, f_n)
             self.grip_force_n = grip_step(self.grip_force_n, phi, dt_s, s)
         return Decision(self.grip_force_n, self.current_a(), True, None, self.mu_hat)
+
+    def _upper_phi(self, phi: float, phi_std: float | None) -> float:
+        """phi plus ``mu_confidence_sigmas`` of its one-sigma error (phi itself when the
+        estimate gives none)."""
+        if phi_std is None or not (math.isfinite(phi_std) and phi_std > 0):
+            return phi
+        return phi + self.mu_confidence_sigmas * phi_std
 
     def on_gross_slip(self, stamp_ns: int) -> Decision:
         """The reflex: the dot moved, so the object slides. Grip (1 + gain) times harder

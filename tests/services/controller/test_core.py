@@ -107,3 +107,59 @@ def test_a_low_phi_under_the_start_up_floor_does_not_inflate_mu_hat():
     for i in range(500):  # a second of 1 N at the force rate
         c.on_load(1.0, t0 + i * 2 * MS)
     assert c.grip_force_n == pytest.approx(1.0 / (0.3 * 0.2), rel=1e-6)
+
+
+def _settled_grip(phi_std_rel: float, sigmas: float, mu_read: float = 1.0, load_n: float = 1.0) -> GripController:
+    """A feed-forward controller closed on an estimator that reads mu_read with a relative
+    error phi_std_rel: phi = f_l / (mu_read f_g), phi_std = phi_std_rel phi, at a steady load."""
+    c = GripController(ControlSettings(law="feedforward", gain=0.5), Transmission(), initial_grip_force_n=1.0,
+                       mu_prior=mu_read, mu_confidence_sigmas=sigmas)
+    for i in range(1, 400):
+        t = i * 40 * MS
+        c.on_load(load_n, t)
+        phi = load_n / (mu_read * c.grip_force_n)
+        c.on_estimate(phi, True, t, load_n, t + MS, normal_force_n=c.grip_force_n, phi_std=phi_std_rel * phi)
+    return c
+
+
+@pytest.mark.parametrize("rel", [0.02, 0.1, 0.25])
+def test_the_feed_forward_holds_the_upper_bound_of_phi_at_the_target(rel):
+    """mu is read at phi + k phi_std: at a steady load the grip settles where phi's upper
+    bound, not phi, is phi_d, so the more uncertain the estimate, the more grip."""
+    c = _settled_grip(rel, 1.0)
+    phi = 1.0 / (1.0 * c.grip_force_n)
+    assert phi * (1.0 + rel) == pytest.approx(0.2, rel=1e-3)
+    exact = _settled_grip(rel, 0.0)
+    assert 1.0 / exact.grip_force_n == pytest.approx(0.2, rel=1e-3)
+    assert c.grip_force_n == pytest.approx(exact.grip_force_n * (1.0 + rel), rel=1e-3)
+
+
+def test_an_uncertain_mu_read_at_a_small_load_holds_more_grip_when_the_load_ramps():
+    """The residual-load case of issue 13: under a standing 0.3 N the history estimate
+    reads mu 1.05 (true 0.8) with phi_std a fifth of phi; the feed-forward then takes
+    the ramp with what it read. At mu's lower bound the true phi stays within
+    phi_d + 0.05 on the ramp; at the estimate itself it reached 0.26."""
+    true_mu, read_mu, rel = 0.8, 1.05, 0.225
+    peaks = {}
+    for sigmas in (0.0, 1.0):
+        c = GripController(ControlSettings(law="feedforward", gain=0.5), Transmission(), initial_grip_force_n=8.0,
+                           mu_prior=0.3, load_lead_s=0.0, mu_confidence_sigmas=sigmas)
+        peak = 0.0
+        for i in range(1, 350):  # 10 s at 0.3 N, then 0.3 -> 1.5 N in 2 s and the first 2 s of a hold
+            t_s = i * 0.04
+            load = 0.3 if t_s < 10 else min(0.3 + 0.6 * (t_s - 10), 1.5)
+            t = int(t_s * 1e9)
+            c.on_load(load, t)
+            true_phi = load / (true_mu * c.grip_force_n)
+            if t_s < 12:  # the estimate read during the hold, until the ramp makes mu observable
+                phi = load / (read_mu * c.grip_force_n)
+                c.on_estimate(phi, True, t, load, t + MS, normal_force_n=c.grip_force_n, phi_std=rel * phi)
+            peak = max(peak, true_phi)
+        peaks[sigmas] = peak
+    assert peaks[0.0] > 0.25  # the failure this guards against
+    assert peaks[1.0] <= 0.2 + 0.05
+
+
+def test_mu_confidence_sigmas_is_checked():
+    with pytest.raises(ConfigError, match="mu_confidence_sigmas"):
+        GripController(ControlSettings(), Transmission(), mu_confidence_sigmas=-1.0)
