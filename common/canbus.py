@@ -45,6 +45,7 @@ from can.interfaces.udp_multicast.bus import (
 
 from common.children import die_with_parent
 from common.errors import ConfigError, DeviceError
+from common.settings import Flag, add_args, nested
 from common.transport import free_loopback_port
 
 log = logging.getLogger(__name__)
@@ -168,27 +169,29 @@ class CanSettings:
         )
 
 
+CAN_GROUP = "CAN bus (python-can; unset = python-can's own config)"
+#: the flags of CanSettings' fields; a rig.toml table keys them can_interface, can_channel,
+#: can_bitrate (a service's settings hold CanSettings with ``nested(..., flags=CAN_FLAGS)``)
+CAN_FLAGS = {
+    "interface": Flag("python-can interface: socketcan, virtual, remote, pcan, ...; unset: "
+                      "CAN_INTERFACE or the python-can config file", name="can-interface",
+                      key="can_interface", show="python-can's config"),
+    "channel": Flag("channel: can0, vcan0, ws://127.0.0.1:PORT/ for remote; unset: CAN_CHANNEL",
+                    name="can-channel", key="can_channel", show="python-can's config"),
+    "bitrate": Flag("bit rate in bit/s, e.g. 1000000; unset: CAN_BITRATE or the interface's",
+                    name="can-bitrate", key="can_bitrate", show="python-can's config"),
+}
+
+
+@dataclass(frozen=True)
+class _CanFlags:
+    can: CanSettings = nested(CanSettings, title=CAN_GROUP, flags=CAN_FLAGS)
+
+
 def add_can_args(parser: argparse.ArgumentParser) -> None:
     """Add ``--can-interface``, ``--can-channel`` and ``--can-bitrate`` (defaults
     None: python-can's own configuration decides)."""
-    group = parser.add_argument_group("CAN bus (python-can; unset = python-can's own config)")
-    group.add_argument(
-        "--can-interface",
-        default=None,
-        help="python-can interface: socketcan, virtual, remote, pcan, ... "
-        "(default: CAN_INTERFACE or the python-can config file)",
-    )
-    group.add_argument(
-        "--can-channel",
-        default=None,
-        help="channel: can0, vcan0, ws://127.0.0.1:PORT/ for remote (default: CAN_CHANNEL)",
-    )
-    group.add_argument(
-        "--can-bitrate",
-        type=int,
-        default=None,
-        help="bit rate in bit/s, e.g. 1000000 (default: CAN_BITRATE or the interface's)",
-    )
+    add_args(parser, _CanFlags)
 
 
 def open_bus(settings: CanSettings | argparse.Namespace, **kwargs: Any) -> can.BusABC:

@@ -25,8 +25,9 @@ SERVICES: dict[str, tuple[str, str, str]] = {
     "recorder": ("services/recorder/README.md", "slipgrip record", "services.recorder.__main__"),
 }
 # flags a README leaves to another's table: the recorder's finger and camera flags
-# are the estimator's
-ELSEWHERE = {"recorder": ("services/estimator/README.md", "Flags")}
+# are the estimator's, the motor's CAN flags the force service's
+ELSEWHERE = {"recorder": ("services/estimator/README.md", "Flags"),
+             "motor": ("services/force/README.md", "Flags")}
 # the real-time tuning flags every service takes are in one table of docs/running.md,
 # whose second column names the services: there, each is opt-in ("off")
 TUNING = ("docs/running.md", "Latency tuning")

@@ -46,6 +46,8 @@ import numpy as np
 
 from common import keys
 from common.canbus import (
+    CAN_FLAGS,
+    CAN_GROUP,
     CanSettings,
     canopen_cob_ids,
     check_id_collisions,
@@ -57,7 +59,6 @@ from common.errors import ConfigError, DeviceError, DeviceTimeoutError
 from common.messages import Wrench
 from common.runtime import Runtime
 from common.settings import (
-    Flag,
     add_args,
     from_args,
     int_auto,
@@ -87,24 +88,13 @@ DEFAULT_TARE_SAMPLES = 100
 RECENT_SAMPLES = 50
 #: the force service's table in rig.toml
 SECTION = "force"
-_CAN_GROUP = "CAN bus (python-can; unset = python-can's own config)"
-#: the CAN flags, keyed in [force] as can_interface, can_channel, can_bitrate
-CAN_FLAGS = {
-    "interface": Flag("python-can interface: socketcan, virtual, remote, pcan, ...; unset: "
-                      "CAN_INTERFACE or the python-can config file", name="can-interface",
-                      key="can_interface", show="python-can's config"),
-    "channel": Flag("channel: can0, vcan0, ws://127.0.0.1:PORT/ for remote; unset: CAN_CHANNEL",
-                    name="can-channel", key="can_channel", show="python-can's config"),
-    "bitrate": Flag("bit rate in bit/s, e.g. 1000000; unset: CAN_BITRATE or the interface's",
-                    name="can-bitrate", key="can_bitrate", show="python-can's config"),
-}
 
 
 @dataclass(frozen=True)
 class ForceSettings:
     """The force service's settings (flags of :func:`add_force_args`)."""
 
-    can: CanSettings = nested(CanSettings, title=_CAN_GROUP, flags=CAN_FLAGS)
+    can: CanSettings = nested(CanSettings, title=CAN_GROUP, flags=CAN_FLAGS)
     base_id: int = setting(
         table.DEFAULT_BASE_ID, "the board's base CAN ID, 0x00..0x7f (the factory setting: IDs "
         "0x200..0x20f)", parse=int_auto, show=f"{table.DEFAULT_BASE_ID:#x}")
