@@ -5,10 +5,14 @@ latency from ``set_current`` to the drive's target current, the timeout-release
 latency (master deadline, and end to end through zenoh and the service), and the
 SYNC period jitter on python-can's ``virtual`` bus and on the loopback CAN server
 (python-can-remote, the bus of separate processes) at a few rates, with the CPU
-this process used.
+this process used; and the master's cyclic traffic at 100 Hz on the ``virtual`` bus
+as a passive listener sees it (SYNC period mean, standard deviation and p99, RPDO1
+and heartbeat rates) with the CPU of the master's own threads (its periodic tasks
+and deadline watch, or the old cycle thread, and its network's notifier).
 
     .venv/bin/python -m pytest -s -m bench bench/test_motor.py
     MOTOR_BENCH_SECONDS=10 .venv/bin/python -m pytest -s -m bench bench/test_motor.py
+    MOTOR_CYCLIC_SECONDS=30 .venv/bin/python -m pytest -s -m bench bench/test_motor.py -k cyclic
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ from services.motor.simulated import SimulatedDriveConfig, SimulatedEpos4
 pytestmark = pytest.mark.bench
 
 SECONDS = float(os.environ.get("MOTOR_BENCH_SECONDS", "3"))
+CYCLIC_SECONDS = float(os.environ.get("MOTOR_CYCLIC_SECONDS", "10"))
 RATES_HZ = [float(v) for v in os.environ.get("MOTOR_BENCH_RATES", "100,200,500").split(",")]
 
 
@@ -230,3 +235,85 @@ def test_sync_jitter_loopback_server() -> None:
             _jitter(open_network, listen_bus, "loopback CAN server")
         finally:
             listen_bus.shutdown()
+
+
+class _FrameStamps(can.Listener):
+    """Arrival time (monotonic) and bus stamp of every frame, by CAN ID."""
+
+    def __init__(self) -> None:
+        self.arrivals: dict[int, list[float]] = {}
+        self.stamps: dict[int, list[float]] = {}
+        self.recording = False
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if self.recording:
+            self.arrivals.setdefault(msg.arbitration_id, []).append(time.monotonic())
+            self.stamps.setdefault(msg.arbitration_id, []).append(msg.timestamp)
+
+
+def _thread_cpu_s(idents: set[int]) -> float:
+    """CPU time [s] of the threads ``idents`` of this process (Linux thread clocks)."""
+    return sum(time.clock_gettime(time.pthread_getcpuclockid(i)) for i in idents)
+
+
+def _period_stats_ms(times_s: list[float], period_s: float) -> str:
+    d = np.diff(np.asarray(times_s)) * 1e3
+    return (f"mean {d.mean():.3f} std {d.std():.3f} p1 {np.percentile(d, 1):.2f} "
+            f"p99 {np.percentile(d, 99):.2f} max {d.max():.2f} ms, "
+            f"|dev| p99 {np.percentile(np.abs(d - period_s * 1e3), 99):.2f} ms")
+
+
+def test_cyclic_traffic_100hz_virtual_bus() -> None:
+    """SYNC at 100 Hz as a passive listener on python-can's virtual bus sees it, and
+    the CPU of the master's threads per second (the drive's and the listener's
+    threads are not counted: they exist before the master's network is opened)."""
+    rate_hz = 100.0
+    channel = f"bench-{uuid.uuid4().hex[:8]}"
+
+    def open_network() -> canopen.Network:
+        network = canopen.Network(can.Bus(interface="virtual", channel=channel))
+        network.NOTIFIER_CYCLE = 0.05
+        network.connect()
+        return network
+
+    listen_bus = can.Bus(interface="virtual", channel=channel)
+    listener = _FrameStamps()
+    notifier = can.Notifier(listen_bus, [listener], timeout=0.05)
+    drive_net = open_network()
+    drive = SimulatedEpos4(drive_net, SimulatedDriveConfig())
+    drive.start()
+    before = {t.ident for t in threading.enumerate()}
+    master_net = open_network()
+    master = Epos4Master(master_net, MasterConfig(max_current_a=2.0, rate_hz=rate_hz))
+    try:
+        master.start()
+        master.set_current(0.5)
+        assert master.wait_for(lambda fb: abs(fb.current_a - 0.5) < 0.01, 5.0)
+        mine = {t.ident for t in threading.enumerate() if t.is_alive()} - before
+        names = sorted(t.name for t in threading.enumerate() if t.ident in mine)
+        mine_int = {i for i in mine if i is not None}
+        listener.recording = True
+        cpu0, proc0, wall0 = _thread_cpu_s(mine_int), time.process_time(), time.monotonic()
+        time.sleep(CYCLIC_SECONDS)  # the measurement window
+        cpu1, proc1, wall1 = _thread_cpu_s(mine_int), time.process_time(), time.monotonic()
+        listener.recording = False
+        healthy = master.feedback.enabled
+    finally:
+        master.close()
+        drive.stop()
+        master_net.disconnect()
+        drive_net.disconnect()
+        notifier.stop()
+        listen_bus.shutdown()
+    wall = wall1 - wall0
+    sync_arrivals = listener.arrivals.get(0x080, [])
+    sync_stamps = listener.stamps.get(0x080, [])
+    rpdo = len(listener.arrivals.get(0x201, []))
+    beats = len(listener.arrivals.get(0x77F, []))
+    print(f"\ncyclic traffic, virtual bus, {rate_hz:.0f} Hz, {wall:.1f} s, drive enabled {healthy}")
+    print(f"  master threads: {', '.join(names)}")
+    print(f"  SYNC {len(sync_arrivals) / wall:.2f}/s, inter-arrival {_period_stats_ms(sync_arrivals, 1 / rate_hz)}")
+    print(f"  SYNC bus stamps: {_period_stats_ms(sync_stamps, 1 / rate_hz)}")
+    print(f"  RPDO1 {rpdo / wall:.2f}/s, heartbeat {beats / wall:.2f}/s")
+    print(f"  CPU of the master's threads {(cpu1 - cpu0) / wall * 1e3:.1f} ms/s; of this process "
+          f"(drive, listener, master) {(proc1 - proc0) / wall * 1e3:.1f} ms/s")

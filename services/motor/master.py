@@ -2,9 +2,9 @@
 
 ``Epos4Master`` drives the EPOS4 through the ``canopen`` package:
 
-0. the cycle thread starts at once, sending only the master's heartbeat, so a
-   drive whose previous master died hears a master again before its heartbeat
-   consumer (0x1016) runs out;
+0. the master's heartbeat (0x700 + ``master_node_id``, every ``heartbeat_ms``)
+   starts at once, so a drive whose previous master died hears a master again
+   before its heartbeat consumer (0x1016) runs out;
 1. the device type (0x1000) must say CiA 402; statusword 0x6041 and modes
    display 0x6061 by SDO. A drive found in *operation enabled* in CST is **taken
    over** (see below). Otherwise: a drive in fault 0x8120/0x8130 (recovery per
@@ -23,15 +23,15 @@
    TPDO1 = statusword 0x6041 + modes display 0x6061 + current actual averaged
    0x30D1:01 (sync), TPDO2 = position 0x6064 + velocity 0x606C (sync), the rest
    not valid (taken over: read back, and rewritten only if they differ);
-5. NMT operational, then the cycle thread at ``rate_hz`` sends RPDO1 and SYNC;
+5. NMT operational, then RPDO1 and SYNC every ``1 / rate_hz``;
 6. the CiA 402 state machine to operation enabled, with a fault reset first when
-   the drive is in fault.
+   the drive is in fault (our sequence, not ``BaseNode402``'s: see ``enable``).
 
 Take-over: a restarted master finds the drive enabled at the current its
 predecessor left (the drive held it, see 0x6007). It sends no NMT state change
 (a CiA 402 drive may treat leaving NMT operational as a lost connection), reads
-0x6071 and writes the same value back, seeds its cycle with controlword
-*enable operation* and that set-point before the first RPDO, and never runs the
+0x6071 and writes the same value back, fills RPDO1 with controlword *enable
+operation* and that set-point before its first transmission, and never runs the
 start-up sequence: the current does not step.
 
 Current set-points go to target torque in per mille of the rated torque:
@@ -40,13 +40,56 @@ constant (flag, else 0x3001:05). Every set-point is clamped to ``max_current_a``
 (and to the drive's output current limit).
 
 Safety: ``close()`` sends 0 A and disables the drive (switch on disabled) unless
-told to hold; ``set_current(..., valid_for_s=T)`` makes the cycle thread itself
-fall back to 0 A when no new set-point comes within T, so a stalled caller
-cannot leave a current on.
+told to hold; ``set_current(..., valid_for_s=T)`` makes the master itself fall
+back to 0 A when no new set-point comes within T, so a stalled caller cannot
+leave a current on.
+
+Cyclic traffic is canopen's: ``network.sync.start(period)`` for SYNC,
+``rpdo[1].start(period)`` for RPDO1 (a controlword or set-point change writes the
+PDO's variables, which call ``pdo.update()``: the running task sends the new data
+from its next frame on, at the same period) and ``network.send_periodic`` for the
+heartbeat. All three are python-can ``send_periodic`` tasks: the kernel's
+broadcast manager on SocketCAN, a python-can thread per task in this process
+elsewhere (``virtual``, the loopback UDP bus, python-can-remote: see below).
+SYNC and RPDO1 are two tasks of one period, RPDO1 started first: it normally
+reaches the drive just before the SYNC that applies it; where scheduling swaps
+the two, the drive applies the set-point one SYNC later. What stays hand-written,
+and why:
+
+- the set-point's validity deadline: a thread (``epos4-setpoint-deadline``) that
+  sleeps until the deadline and then puts 0 A into RPDO1. A periodic task sends
+  what it was given; nothing in canopen or python-can expires it. The thread
+  wakes only when a deadline is set or shortened, and at its expiry;
+- errors counted when the bus fails: python-can's thread-based task stops for
+  good at its first failed send unless it has an ``on_error`` handler, which
+  canopen does not give it; the master sets ours on each task (the private
+  ``_task`` of canopen's ``PeriodicMessageTask``), which counts the failure
+  (``send_errors``, ``last_error``) and keeps the task sending, so SYNC resumes
+  when the bus does. The kernel's and the server's tasks report no send errors to
+  us: there a failing bus shows as stale feedback;
+- python-can-remote (0.3.0) runs a periodic task in its server, not in the client,
+  and there it outlives a killed client: the server's thread that relays frames
+  to the client dies on the dead socket before it shuts that client's bus down,
+  which is what would stop its tasks. Our heartbeat would go on after the master
+  died and the drive's watchdog would never act (``test_processes.py`` saw no
+  heartbeat loss in 10 s after a SIGKILL). On a python-can-remote bus the master
+  therefore gives its bus instance back python-can's default
+  ``_send_periodic_internal`` (a thread in this process, gone with it). Its
+  ``modify_data`` is broken besides (it stops the task, then raises TypeError on
+  ``super(self)``).
+
+What changed with it: on SocketCAN the heartbeat and SYNC no longer stop when
+the master's Python stalls (the kernel sends them): a drive keeps its last
+set-point as long as the master's process and socket live, and its watchdog
+(0x1016) acts when the process dies or closes the bus, not when it is merely
+descheduled. A thread-based task
+that overran catches up in a burst of frames (python-can keeps its schedule),
+where the old cycle thread skipped.
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import threading
@@ -56,7 +99,10 @@ from dataclasses import dataclass
 
 import can
 import canopen
+from can.broadcastmanager import ThreadBasedCyclicSendTask
+from can_remote.client import RemoteBus
 from canopen.emcy import EmcyError
+from canopen.network import PeriodicMessageTask
 from canopen.pdo import PdoMap
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
@@ -72,6 +118,23 @@ NMT_OPERATIONAL = 5  # state byte of our heartbeat
 
 #: SDO requests resent after a timeout before the drive counts as not answering
 SDO_RETRIES = 3
+
+
+class _FirstAndEveryThousandth(logging.Filter):
+    """python-can logs every failed periodic send with its traceback (logger
+    ``can.bcm``), three tasks at ``rate_hz`` while a bus is down; pass the first and
+    every 1000th (the master counts them all in ``send_errors``)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen = 0
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        self.seen += 1
+        return self.seen == 1 or self.seen % 1000 == 0
+
+
+_SEND_ERROR_LOG_FILTER = _FirstAndEveryThousandth()
 
 
 @dataclass(frozen=True)
@@ -227,16 +290,19 @@ class Epos4Master:
         self._setpoint_a = 0.0
         self._deadline: float | None = None  # monotonic s after which 0 A applies
         self._sent_permille = 0
+        self._rpdo_lock = threading.Lock()  # one writer of RPDO1 at a time: the last wins
+        self._rpdo_content: tuple[int, int] | None = None  # (controlword, per mille) in RPDO1
+        self._cyclic = False  # the SYNC and RPDO1 tasks run
+        self._heartbeat: PeriodicMessageTask | None = None
+        self._deadline_changed = threading.Condition(self._lock)
         self._raw: dict[str, int] = {}
         self._stamp_ns = 0
         self._rx_monotonic = 0.0
         self._tpdo1_count = 0
         self._emcy_code: int | None = None
         self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._deadline_thread: threading.Thread | None = None
         self._started = False
-        self._configuring = False
-        self.cycle_count = 0
         self.send_errors = 0
         self.last_error: str | None = None
         # Filled from the drive in start().
@@ -256,29 +322,31 @@ class Epos4Master:
 
         Raises DeviceTimeoutError (no SDO answer), DeviceFaultError (fault that
         does not clear) or DeviceError (anything else the drive refuses)."""
+        bus = self._network.bus
+        if isinstance(bus, RemoteBus):  # its periodic tasks would outlive us (module docstring)
+            bus._send_periodic_internal = functools.partial(  # python-can's default
+                can.BusABC._send_periodic_internal, bus)
         self._network.add_node(self.node)
         self.node.emcy.add_callback(self._on_emcy)
         self.node.tpdo[1].add_callback(self._on_tpdo1)
         self.node.tpdo[2].add_callback(self._on_tpdo2)
-        with self._lock:
-            self._configuring = True  # heartbeat only until the PDOs are set up
         self._stop.clear()
-        self._thread = threading.Thread(target=self._cycle, name="epos4-sync", daemon=True)
-        self._thread.start()
+        self._deadline_thread = threading.Thread(target=self._expire_setpoints,
+                                                 name="epos4-setpoint-deadline", daemon=True)
+        self._deadline_thread.start()
         try:
+            self._start_heartbeat()  # heartbeat only until the PDOs are set up
             taken_permille = self._set_up_drive()
+            with self._lock:
+                if taken_permille is not None:
+                    # The first RPDO carries what the drive already does: no step.
+                    self._controlword = obj.CW_ENABLE_OPERATION
+                    self._setpoint_a = self._current_for_permille(taken_permille)
+            self._start_cyclic()
         except DeviceError:
-            self._stop.set()
-            self._thread.join(timeout=2.0)
-            self._thread = None
+            self._stop_periodic()
             self._detach()
             raise
-        with self._lock:
-            if taken_permille is not None:
-                # The first RPDO carries what the drive already does: no step.
-                self._controlword = obj.CW_ENABLE_OPERATION
-                self._setpoint_a = self._current_for_permille(taken_permille)
-            self._configuring = False
         self._started = True
         if taken_permille is not None:
             self._confirm_take_over(taken_permille)
@@ -481,10 +549,23 @@ class Epos4Master:
 
         Raises DeviceFaultError if the fault does not clear, DeviceTimeoutError if
         the drive does not follow within ``state_timeout_s``.
+
+        Each step's controlword is p402's (``objects.controlword_toward_enabled``);
+        the sequence around it is ours, not ``BaseNode402.state = 'OPERATION
+        ENABLED'``, because that one (canopen 2.4.1) writes the fault reset 0x0080
+        straight after the last word, so when that word had bit 7 set (a reset the
+        drive refused) there is no rising edge and the drive stays in fault, and its
+        ``reset_from_fault``, which writes 0x0000 first, then waits out its whole
+        0.4 s (its own FIXME says so) on every reset; its timeouts are fixed class
+        attributes (0.4 s a step, 0.8 s in all) where ours is ``state_timeout_s``;
+        and it raises a bare RuntimeError, where ours tells a fault that does not
+        clear (DeviceFaultError, with the code, 0x603F read when no EMCY came) from a
+        drive that does not follow (DeviceTimeoutError, with state and statusword).
         """
         with self._lock:
             self._setpoint_a = 0.0
             self._deadline = None
+        self._update_rpdo()
         deadline = time.monotonic() + self.config.state_timeout_s
         with self._lock:
             seen = self._tpdo1_count
@@ -519,15 +600,13 @@ class Epos4Master:
                 self._command(obj.CW_DISABLE_VOLTAGE)
                 self._command(obj.CW_FAULT_RESET)
             elif state == obj.State.FAULT_REACTION_ACTIVE:
-                self._wait_cycles(1)
-            elif state == obj.State.QUICK_STOP_ACTIVE:
-                self._command(obj.CW_DISABLE_VOLTAGE)
-            elif state == obj.State.READY_TO_SWITCH_ON:
-                self._command(obj.CW_SWITCH_ON)
-            elif state == obj.State.SWITCHED_ON:
-                self._command(obj.CW_ENABLE_OPERATION)
-            else:  # not ready, switch on disabled, unknown
+                self._wait_cycles(1)  # goes to fault by itself
+            elif state is None:  # a statusword of no CiA 402 state
                 self._command(obj.CW_SHUTDOWN)
+            else:
+                controlword = obj.controlword_toward_enabled(state)
+                assert controlword is not None  # only fault, fault reaction and enabled lack one
+                self._command(controlword)
 
     def _learn_error_code(self) -> None:
         """Read 0x603F when the drive is in fault and no EMCY told us why (it
@@ -549,6 +628,7 @@ class Epos4Master:
         """Send ``controlword`` and wait until a statusword sampled after it arrived."""
         with self._lock:
             self._controlword = controlword
+        self._update_rpdo()
         self._wait_cycles(2)
 
     def _wait_cycles(self, n: int) -> None:
@@ -583,6 +663,7 @@ class Epos4Master:
             self._setpoint_a = 0.0
             self._deadline = None
             self._controlword = obj.CW_QUICK_STOP
+        self._update_rpdo()
         logger.warning("EPOS4 node %d: quick stop", self.config.node_id)
 
     def disable(self, timeout_s: float | None = None) -> None:
@@ -594,6 +675,7 @@ class Epos4Master:
             self._setpoint_a = 0.0
             self._deadline = None
             self._controlword = obj.CW_DISABLE_VOLTAGE
+        self._update_rpdo()
         timeout_s = self.config.state_timeout_s if timeout_s is None else timeout_s
         ok = self.wait_for(lambda fb: fb.state in (obj.State.SWITCH_ON_DISABLED,
                                                    obj.State.FAULT) and not fb.stale, timeout_s)
@@ -610,24 +692,23 @@ class Epos4Master:
             self._setpoint_a = 0.0
             self._deadline = None
             self._controlword = obj.CW_DISABLE_VOLTAGE
+        self._update_rpdo()
         fb = self.feedback
         if fb.stale or fb.fault_code in obj.COMM_RESET_FAULTS:
             logger.info("EPOS4 node %d silent or in a communication fault: setting it up "
                         "again", self.config.node_id)
-            with self._lock:
-                self._configuring = True
+            self._stop_cyclic()  # the PDO maps are rebuilt
             try:
                 self._set_up_drive()
             finally:
-                with self._lock:
-                    self._configuring = False
+                self._start_cyclic()
         self.enable()
 
     # --- set-points --------------------------------------------------------------------
     def set_current(self, current_a: float, valid_for_s: float | None = None) -> None:
         """Set the motor current [A], clamped to the current limit.
 
-        ``valid_for_s``: after this long without a new set-point the cycle sends
+        ``valid_for_s``: after this long without a new set-point the master sends
         0 A (None: keep this set-point until the next). NaN counts as 0 A.
         """
         if not math.isfinite(current_a):
@@ -635,7 +716,11 @@ class Epos4Master:
         limit = self.current_limit_a
         with self._lock:
             self._setpoint_a = max(-limit, min(limit, current_a))
+            previous = self._deadline
             self._deadline = None if valid_for_s is None else time.monotonic() + valid_for_s
+            if self._deadline is not None and (previous is None or self._deadline < previous):
+                self._deadline_changed.notify()  # sooner than the watch sleeps until
+        self._update_rpdo()
 
     def permille_for(self, current_a: float) -> int:
         """Target torque 0x6071 [per mille of the rated torque] for ``current_a``."""
@@ -645,7 +730,7 @@ class Epos4Master:
 
     @property
     def commanded_current_a(self) -> float:
-        """The current the cycle sends now [A] (after clamp and validity)."""
+        """The current the master sends now [A] (after clamp and validity)."""
         with self._lock:
             return self._effective_setpoint(time.monotonic())
 
@@ -654,55 +739,150 @@ class Epos4Master:
             return 0.0
         return self._setpoint_a
 
-    # --- cycle -------------------------------------------------------------------------
-    def _cycle(self) -> None:
-        period = self.config.period_s
+    # --- cyclic traffic ----------------------------------------------------------------
+    def _start_heartbeat(self) -> None:
+        """Our heartbeat (NMT state operational) every ``heartbeat_ms`` (0: none)."""
+        if self.config.heartbeat_ms <= 0 or self._heartbeat is not None:
+            return
+        try:
+            self._heartbeat = self._network.send_periodic(
+                0x700 + self.config.master_node_id, bytes([NMT_OPERATIONAL]),
+                self.config.heartbeat_ms / 1000.0)
+        except can.CanError as err:
+            raise DeviceError(f"cannot start the master's heartbeat: {err}") from err
+        self._keep_sending(self._heartbeat)
+
+    def _start_cyclic(self) -> None:
+        """RPDO1 then SYNC, each a periodic task of ``period_s`` (step 5)."""
+        if self._cyclic:
+            return
+        period_s = self.config.period_s
         rpdo = self.node.rpdo[1]
-        next_t = time.monotonic()
-        heartbeat_s = self.config.heartbeat_ms / 1000.0
-        next_heartbeat = next_t
-        while not self._stop.is_set():
-            now = time.monotonic()
-            with self._lock:
-                controlword = self._controlword
-                current_a = self._effective_setpoint(now)
-                if controlword != obj.CW_ENABLE_OPERATION:
-                    current_a = 0.0
-                configuring = self._configuring
+        failed: can.CanError | None = None
+        with self._rpdo_lock:
+            self._rpdo_content = None
+            self._fill_rpdo()
             try:
-                if not configuring:  # the PDO maps are being rebuilt (or not read) otherwise
-                    permille = self.permille_for(current_a)
-                    rpdo[obj.CONTROLWORD].raw = controlword
-                    rpdo[obj.TARGET_TORQUE].raw = permille
-                    rpdo.transmit()
-                    self._network.sync.transmit()
-                    self._sent_permille = permille
-                    self.cycle_count += 1
-                if heartbeat_s > 0 and now >= next_heartbeat:
-                    self._network.send_message(0x700 + self.config.master_node_id,
-                                               bytes([NMT_OPERATIONAL]))
-                    next_heartbeat = max(next_heartbeat + heartbeat_s, now)
-            except Exception as err:  # noqa: BLE001 -- the cycle must outlive a bad bus
-                # (python-can-remote raises its own types; canopen re-raises the
-                # notifier's). Without SYNC and our heartbeat the drive's watchdog
-                # takes it to 0 A; we keep trying in case the bus comes back.
-                self.send_errors += 1
-                self.last_error = f"CAN send failed: {type(err).__name__}: {err}"
-                if self.send_errors in (1, 10) or self.send_errors % 1000 == 0:
-                    logger.warning("EPOS4 cycle (%d errors): %s", self.send_errors,
-                                   self.last_error)
-            with self._changed:
-                self._changed.notify_all()  # let waiters re-check staleness
-            next_t += period
-            delay = next_t - time.monotonic()
-            if delay < -period:  # overrun: do not try to catch up in a burst
-                next_t = time.monotonic()
-                delay = 0.0
-            self._stop.wait(max(0.0, delay))
+                rpdo.start(period_s)
+                self._keep_sending(rpdo._task)  # canopen keeps the task private
+                # The task's frame shares its bytearray with the PDO until the first
+                # update, which gives it a copy: from then on a write to the PDO's
+                # variables never reaches a frame half done.
+                rpdo.update()
+                self._network.sync.start(period_s)
+                self._keep_sending(self._network.sync._task)  # the same
+            except can.CanError as err:
+                failed = err
+            self._cyclic = True  # what started must be stopped
+        if failed is not None:
+            self._stop_cyclic()
+            raise DeviceError(f"cannot start SYNC and RPDO1: {failed}") from failed
+
+    def _stop_cyclic(self) -> None:
+        """Stop SYNC and RPDO1 (once)."""
+        with self._rpdo_lock:
+            if not self._cyclic:
+                return
+            self._cyclic = False
+            for stop in (self._network.sync.stop, self.node.rpdo[1].stop):
+                try:
+                    stop()
+                except can.CanError as err:
+                    self._count_send_error(err)
+
+    def _stop_periodic(self) -> None:
+        """Stop everything periodic of this master: SYNC, RPDO1, heartbeat, the deadline watch."""
+        self._stop_cyclic()
+        if self._heartbeat is not None:
+            try:
+                self._heartbeat.stop()
+            except can.CanError as err:
+                self._count_send_error(err)
+            self._heartbeat = None
+        self._stop.set()
+        with self._deadline_changed:
+            self._deadline_changed.notify()
+        if self._deadline_thread is not None:
+            self._deadline_thread.join(timeout=2.0)
+            self._deadline_thread = None
+
+    def _keep_sending(self, periodic: PeriodicMessageTask | None) -> None:
+        """Make python-can's thread task under ``periodic`` outlive a failing bus
+        (see the module docstring); the kernel's needs nothing."""
+        task = getattr(periodic, "_task", None)
+        if isinstance(task, ThreadBasedCyclicSendTask):
+            task.on_error = self._on_send_error
+            logging.getLogger("can.bcm").addFilter(_SEND_ERROR_LOG_FILTER)
+
+    def _on_send_error(self, err: Exception) -> bool:
+        """python-can's ``on_error`` of our tasks: count, and go on sending (True)."""
+        # Without SYNC and our heartbeat the drive's watchdog takes it to 0 A; we
+        # keep trying in case the bus comes back.
+        self._count_send_error(err)
+        return not self._stop.is_set()
+
+    def _count_send_error(self, err: Exception) -> None:
+        self.send_errors += 1
+        self.last_error = f"CAN send failed: {type(err).__name__}: {err}"
+        if self.send_errors in (1, 10) or self.send_errors % 1000 == 0:
+            logger.warning("EPOS4 cyclic traffic (%d errors): %s", self.send_errors,
+                           self.last_error)
+
+    def _fill_rpdo(self) -> bool:
+        """Write the controlword and the target torque into RPDO1's variables (each
+        write calls ``pdo.update()``: a running task sends them from its next frame);
+        False when they are already there. Call with ``_rpdo_lock`` held."""
+        with self._lock:
+            controlword = self._controlword
+            current_a = self._effective_setpoint(time.monotonic()) \
+                if controlword == obj.CW_ENABLE_OPERATION else 0.0
+        permille = self.permille_for(current_a)
+        if self._rpdo_content == (controlword, permille):
+            return False
+        rpdo = self.node.rpdo[1]
+        # The target torque first: a frame sent between the two writes then carries
+        # the new torque with the old controlword, which is safe both ways (a
+        # controlword other than enable operation always comes with 0 here).
+        rpdo[obj.TARGET_TORQUE].raw = permille
+        rpdo[obj.CONTROLWORD].raw = controlword
+        self._rpdo_content = (controlword, permille)
+        self._sent_permille = permille
+        return True
+
+    def _update_rpdo(self) -> None:
+        """Hand a changed controlword or set-point to the running RPDO1 task."""
+        with self._rpdo_lock:
+            if not self._cyclic:  # not yet started (no motor data), or being set up again
+                return
+            try:
+                self._fill_rpdo()
+            except Exception as err:  # noqa: BLE001 -- python-can-remote raises its own types
+                self._rpdo_content = None  # written again with the next change
+                self._count_send_error(err)
+
+    def _expire_setpoints(self) -> None:
+        """The deadline watch: 0 A into RPDO1 when a set-point's ``valid_for_s`` ran out."""
+        while True:
+            with self._deadline_changed:
+                while not self._stop.is_set():
+                    deadline = self._deadline
+                    if deadline is None:
+                        self._deadline_changed.wait()
+                        continue
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        self._setpoint_a = 0.0
+                        self._deadline = None
+                        break
+                    self._deadline_changed.wait(remaining)
+                else:
+                    return
+            logger.debug("EPOS4 node %d: set-point expired, 0 A", self.config.node_id)
+            self._update_rpdo()
 
     @property
     def sent_permille(self) -> int:
-        """The target torque of the last RPDO sent [per mille]."""
+        """The target torque in RPDO1 now [per mille]."""
         return self._sent_permille
 
     # --- feedback ----------------------------------------------------------------------
@@ -776,7 +956,8 @@ class Epos4Master:
     def close(self, hold: bool = False) -> None:
         """Stop the master. Unless ``hold``, first 0 A and switch on disabled.
 
-        With ``hold`` the last set-point stays on the drive (no more SYNC/RPDO).
+        With ``hold`` the last set-point stays on the drive (no more SYNC/RPDO,
+        no heartbeat).
         Never raises; a failure to disable is logged at ERROR.
         """
         if self._started and hold:
@@ -791,10 +972,7 @@ class Epos4Master:
             except DeviceError as err:
                 logger.error("EPOS4 node %d: could not confirm the disable: %s",
                              self.config.node_id, err)
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
+        self._stop_periodic()
         if self._started and not hold:
             try:  # belt and braces: the controlword once more by SDO; watchdog off
                 self.node.sdo[obj.CONTROLWORD].raw = obj.CW_DISABLE_VOLTAGE

@@ -1,8 +1,12 @@
-"""CANopen objects of a Maxon EPOS4 and the CiA 402 constants, as data.
+"""Names of the CANopen objects of a Maxon EPOS4 and the CiA 402 constants, as data.
 
-Nothing here talks to a bus: ``od.py`` turns ``OBJECTS`` into a
-``canopen.ObjectDictionary`` for the master and for the simulated drive, and
-``master.py`` / ``simulated.py`` use the constants below.
+Nothing here talks to a bus. The objects themselves (types, access, power-up
+values) are in ``epos4.eds``, which ``od.py`` loads into a
+``canopen.ObjectDictionary`` for the master and for the simulated drive; this
+module names their indices for ``master.py`` / ``simulated.py``, and holds the
+CiA 402 state machine tables: canopen's (``canopen.profiles.p402.State402``)
+where they are the same as CiA 402's and ours, ours where a drive needs more than
+a master's table (see the comments at each).
 
 Object numbers and types follow the EPOS4 Firmware Specification (maxon document
 rel8234) and CiA 402. Where a source was not at hand the assumption is marked
@@ -32,46 +36,13 @@ rel8234) and CiA 402. Where a source was not at hand the assumption is marked
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from enum import IntEnum
 
-# --- data type names (mapped to canopen.objectdictionary codes in od.py) ---------------
-BOOL = "BOOLEAN"
-I8 = "INTEGER8"
-I16 = "INTEGER16"
-I32 = "INTEGER32"
-U8 = "UNSIGNED8"
-U16 = "UNSIGNED16"
-U32 = "UNSIGNED32"
-STR = "VISIBLE_STRING"
+from canopen.profiles.p402 import State402
 
-VENDOR_ID_MAXON = 0x000000FB
-# CiA 402 device type: bits 0..15 profile 402, bits 16..23 "servo drive" (2).
+# CiA 402 device type: bits 0..15 profile 402, bits 16..23 "servo drive" (2); the
+# value of 0x1000 in epos4.eds.
 DEVICE_TYPE_SERVO_402 = 0x00020192
-
-# A node-relative default: the final value is base + node id (COB-IDs).
-NODE_ID_RELATIVE = "node"
-
-
-@dataclass(frozen=True)
-class Entry:
-    """One object (or one sub-object of a record) of the drive.
-
-    ``record`` names the record when the entry is a sub-object; ``default`` is
-    the value at power-up (``None``: no stored value, e.g. live process data);
-    ``node_relative`` adds the node id to ``default`` (COB-IDs).
-    """
-
-    index: int
-    subindex: int
-    name: str
-    data_type: str
-    access: str
-    default: int | str | None = None
-    pdo: bool = False
-    record: str | None = None
-    node_relative: bool = False
-
 
 # --- named indices -----------------------------------------------------------------------
 DEVICE_TYPE = 0x1000
@@ -125,13 +96,6 @@ PDO_TRANS_SYNC_MAX = 240
 PDO_TRANS_EVENT_VENDOR = 254
 PDO_TRANS_EVENT = 255
 
-# Simulated motor defaults: a maxon EC 45 flat-like motor (about 3.2 A nominal,
-# 36.9 mNm/A); the real values come from the drive's 0x3001.
-DEFAULT_NOMINAL_CURRENT_MA = 3210
-DEFAULT_OUTPUT_CURRENT_LIMIT_MA = 6420
-DEFAULT_TORQUE_CONSTANT_UNM_PER_A = 36900
-DEFAULT_MAX_TORQUE_PERMILLE = 2000
-
 
 class Mode(IntEnum):
     """Modes of operation (0x6060 / 0x6061) the EPOS4 supports."""
@@ -161,13 +125,16 @@ class Cw(IntEnum):
     HALT = 1 << 8
 
 
-# Device control commands (the value the master writes).
-CW_DISABLE_VOLTAGE = 0x0000
-CW_QUICK_STOP = 0x0002
-CW_SHUTDOWN = 0x0006
-CW_SWITCH_ON = 0x0007
-CW_ENABLE_OPERATION = 0x000F
-CW_FAULT_RESET = 0x0080
+# Device control commands (the value the master writes): canopen's p402 words, the
+# same as CiA 402's.
+CW_DISABLE_VOLTAGE = State402.CW_DISABLE_VOLTAGE  # 0x0000
+CW_QUICK_STOP = State402.CW_QUICK_STOP  # 0x0002
+CW_SHUTDOWN = State402.CW_SHUTDOWN  # 0x0006
+CW_SWITCH_ON = State402.CW_SWITCH_ON  # 0x0007
+CW_ENABLE_OPERATION = State402.CW_OPERATION_ENABLED  # 0x000F
+# p402 names 0x0080 after the state it leads to from fault (CW_SWITCH_ON_DISABLED,
+# transition 15); it is the fault reset bit 7, which acts on its rising edge only
+CW_FAULT_RESET = State402.CW_SWITCH_ON_DISABLED  # 0x0080
 
 
 class Command(IntEnum):
@@ -183,6 +150,9 @@ class Command(IntEnum):
 
 
 # (mask, value, command), checked in this order; fault reset (bit 7) is an edge, apart.
+# Ours, not p402's: a drive decodes a controlword by CiA 402's masks (bits 4-6, 8 and
+# up are "don't care": 0x010F with halt is still enable operation), while p402's
+# CW_CODE_COMMANDS is a master's table of the exact words it writes.
 CONTROLWORD_COMMANDS: tuple[tuple[int, int, Command], ...] = (
     (0x0082, 0x0000, Command.DISABLE_VOLTAGE),
     (0x0086, 0x0002, Command.QUICK_STOP),
@@ -223,19 +193,17 @@ class State(IntEnum):
     FAULT = 7
 
 
-# (mask, value) of the statusword for each state (CiA 402 table), and the
-# statusword bits the simulated drive sets in that state (voltage enabled when
-# the power stage may be on).
+def p402_name(state: State) -> str:
+    """The name canopen's p402 gives ``state`` ('OPERATION ENABLED')."""
+    return state.name.replace("_", " ")
+
+
+# (mask, value) of the statusword for each state: canopen's p402 table (CiA 402's;
+# ours was the same, entry for entry).
 STATE_MASKS: dict[State, tuple[int, int]] = {
-    State.NOT_READY_TO_SWITCH_ON: (0x004F, 0x0000),
-    State.SWITCH_ON_DISABLED: (0x004F, 0x0040),
-    State.READY_TO_SWITCH_ON: (0x006F, 0x0021),
-    State.SWITCHED_ON: (0x006F, 0x0023),
-    State.OPERATION_ENABLED: (0x006F, 0x0027),
-    State.QUICK_STOP_ACTIVE: (0x006F, 0x0007),
-    State.FAULT_REACTION_ACTIVE: (0x004F, 0x000F),
-    State.FAULT: (0x004F, 0x0008),
-}
+    state: State402.SW_MASK[p402_name(state)] for state in State}
+# The statusword bits the simulated drive sets in each state (voltage enabled when the
+# power stage may be on). Ours: p402 only reads statuswords, it has no drive to be.
 STATE_BITS: dict[State, int] = {
     State.NOT_READY_TO_SWITCH_ON: 0x0000,
     State.SWITCH_ON_DISABLED: 0x0040,
@@ -256,6 +224,18 @@ def state_of_statusword(statusword: int) -> State | None:
     return None
 
 
+def controlword_toward_enabled(state: State) -> int | None:
+    """The controlword that takes a drive in ``state`` one step toward operation
+    enabled, from p402's tables (``next_state_indirect`` and ``TRANSITIONTABLE``);
+    None where the master does more than one word: fault (p402's 0x0080 alone is no
+    rising edge when bit 7 is still set, so the master writes 0x0000 first), fault
+    reaction active (automatic: the master waits) and operation enabled (there)."""
+    if state in (State.FAULT, State.FAULT_REACTION_ACTIVE, State.OPERATION_ENABLED):
+        return None
+    name = p402_name(state)
+    return int(State402.TRANSITIONTABLE[(name, State402.next_state_indirect(name))])
+
+
 # States in which the power stage may drive current.
 POWERED_STATES = frozenset({State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE,
                             State.FAULT_REACTION_ACTIVE})
@@ -264,9 +244,8 @@ POWERED_STATES = frozenset({State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE,
 # (slow-down ramp / quick-stop ramp / current limit / voltage limit) then
 # switch on disabled; 5/6/7/8 the same but stay in quick stop active.
 QUICK_STOP_TO_SWITCH_ON_DISABLED = frozenset({0, 1, 2, 3, 4})
-# ASSUMPTION: the EPOS4 default is 2 (quick-stop ramp, then switch on disabled).
-DEFAULT_QUICK_STOP_OPTION_CODE = 2
-
+# ASSUMPTION: the EPOS4 default of 0x605A is 2 (quick-stop ramp, then switch on
+# disabled); epos4.eds carries it.
 
 
 class AbortConnectionOption(IntEnum):
@@ -319,139 +298,3 @@ def error_register_for(code: int) -> int:
     elif family == 0x8000:
         bits |= ERR_REG_COMMUNICATION
     return bits
-
-
-# --- the object table --------------------------------------------------------------------
-def _pdo_comm(base: int, n: int, rx: bool) -> list[Entry]:
-    index = base + n - 1
-    kind = "RPDO" if rx else "TPDO"
-    record = f"{kind}{n} communication parameter"
-    cob_base = (0x200 if rx else 0x180) + 0x100 * (n - 1)
-    # Defaults: RPDO1 and TPDO1 valid, event driven; the others not valid. The
-    # master rewrites all of it by SDO at start-up.
-    cob_default = cob_base if n == 1 else cob_base | PDO_DISABLED
-    entries = [
-        Entry(index, 0, "Highest sub-index supported", U8, "const", 5 if not rx else 2,
-              record=record),
-        Entry(index, 1, "COB-ID", U32, "rw", cob_default, record=record, node_relative=True),
-        Entry(index, 2, "Transmission type", U8, "rw", PDO_TRANS_EVENT, record=record),
-    ]
-    if not rx:
-        entries += [
-            Entry(index, 3, "Inhibit time", U16, "rw", 0, record=record),
-            Entry(index, 5, "Event timer", U16, "rw", 0, record=record),
-        ]
-    return entries
-
-
-def _pdo_map(base: int, n: int, rx: bool, defaults: tuple[int, ...]) -> list[Entry]:
-    index = base + n - 1
-    record = f"{'RPDO' if rx else 'TPDO'}{n} mapping parameter"
-    entries = [Entry(index, 0, "Number of mapped objects", U8, "rw", len(defaults),
-                     record=record)]
-    for sub in range(1, 9):
-        value = defaults[sub - 1] if sub <= len(defaults) else 0
-        entries.append(Entry(index, sub, f"Mapped object {sub}", U32, "rw", value,
-                             record=record))
-    return entries
-
-
-def mapping_value(index: int, subindex: int, bits: int) -> int:
-    """The 32-bit PDO mapping entry for an object: index, subindex, length in bits."""
-    return (index << 16) | (subindex << 8) | bits
-
-
-def _table() -> tuple[Entry, ...]:
-    e: list[Entry] = [
-        Entry(DEVICE_TYPE, 0, "Device type", U32, "ro", DEVICE_TYPE_SERVO_402),
-        Entry(ERROR_REGISTER, 0, "Error register", U8, "ro", 0, pdo=True),
-        Entry(COB_ID_SYNC, 0, "COB-ID SYNC", U32, "rw", 0x80),
-        Entry(COMMUNICATION_CYCLE_PERIOD, 0, "Communication cycle period", U32, "rw", 0),
-        Entry(DEVICE_NAME, 0, "Manufacturer device name", STR, "const", "EPOS4"),
-        Entry(COB_ID_EMCY, 0, "COB-ID EMCY", U32, "rw", 0x80, node_relative=True),
-        Entry(CONSUMER_HEARTBEAT_TIME, 0, "Highest sub-index supported", U8, "const", 1,
-              record="Consumer heartbeat time"),
-        # bits 16..23 producer node id, bits 0..15 time in ms; 0 = not used.
-        Entry(CONSUMER_HEARTBEAT_TIME, 1, "Consumer heartbeat time 1", U32, "rw", 0,
-              record="Consumer heartbeat time"),
-        Entry(PRODUCER_HEARTBEAT_TIME, 0, "Producer heartbeat time", U16, "rw", 0),
-        Entry(IDENTITY, 0, "Highest sub-index supported", U8, "const", 4, record="Identity"),
-        Entry(IDENTITY, 1, "Vendor-ID", U32, "ro", VENDOR_ID_MAXON, record="Identity"),
-        Entry(IDENTITY, 2, "Product code", U32, "ro", 0x69500000, record="Identity"),
-        Entry(IDENTITY, 3, "Revision number", U32, "ro", 0, record="Identity"),
-        Entry(IDENTITY, 4, "Serial number", U32, "ro", 0, record="Identity"),
-    ]
-    for n in range(1, PDO_COUNT + 1):
-        e += _pdo_comm(RPDO_COMM, n, rx=True)
-    e += _pdo_map(RPDO_MAP, 1, True, (mapping_value(CONTROLWORD, 0, 16),))
-    for n in range(2, PDO_COUNT + 1):
-        e += _pdo_map(RPDO_MAP, n, True, ())
-    for n in range(1, PDO_COUNT + 1):
-        e += _pdo_comm(TPDO_COMM, n, rx=False)
-    e += _pdo_map(TPDO_MAP, 1, False, (mapping_value(STATUSWORD, 0, 16),))
-    for n in range(2, PDO_COUNT + 1):
-        e += _pdo_map(TPDO_MAP, n, False, ())
-    md = "Motor data"
-    e += [
-        Entry(MOTOR_DATA, 0, "Highest sub-index supported", U8, "const", 5, record=md),
-        Entry(MOTOR_DATA, MOTOR_NOMINAL_CURRENT_SUB, "Nominal current", U32, "rw",
-              DEFAULT_NOMINAL_CURRENT_MA, record=md),
-        Entry(MOTOR_DATA, MOTOR_OUTPUT_CURRENT_LIMIT_SUB, "Output current limit", U32, "rw",
-              DEFAULT_OUTPUT_CURRENT_LIMIT_MA, record=md),
-        Entry(MOTOR_DATA, MOTOR_POLE_PAIRS_SUB, "Number of pole pairs", U8, "rw", 8,
-              record=md),
-        Entry(MOTOR_DATA, MOTOR_THERMAL_TIME_CONSTANT_SUB, "Thermal time constant winding",
-              U16, "rw", 400, record=md),
-        Entry(MOTOR_DATA, MOTOR_TORQUE_CONSTANT_SUB, "Torque constant", U32, "rw",
-              DEFAULT_TORQUE_CONSTANT_UNM_PER_A, record=md),
-    ]
-    ca = "Current actual values"
-    e += [
-        Entry(CURRENT_ACTUAL_VALUES, 0, "Highest sub-index supported", U8, "const", 2,
-              record=ca),
-        Entry(CURRENT_ACTUAL_VALUES, CURRENT_ACTUAL_AVERAGED_SUB,
-              "Current actual value averaged", I32, "ro", None, pdo=True, record=ca),
-        Entry(CURRENT_ACTUAL_VALUES, CURRENT_ACTUAL_SUB, "Current actual value", I32, "ro",
-              None, pdo=True, record=ca),
-    ]
-    ta = "Torque actual values"
-    e += [
-        Entry(TORQUE_ACTUAL_VALUES, 0, "Highest sub-index supported", U8, "const", 1,
-              record=ta),
-        Entry(TORQUE_ACTUAL_VALUES, TORQUE_ACTUAL_AVERAGED_SUB,
-              "Torque actual value averaged", I16, "ro", None, pdo=True, record=ta),
-    ]
-    e += [
-        Entry(ABORT_CONNECTION_OPTION_CODE, 0, "Abort connection option code", I16, "rw",
-              int(DEFAULT_ABORT_CONNECTION_OPTION)),
-        Entry(ERROR_CODE, 0, "Error code", U16, "ro", 0, pdo=True),
-        Entry(CONTROLWORD, 0, "Controlword", U16, "rw", 0, pdo=True),
-        Entry(STATUSWORD, 0, "Statusword", U16, "ro", None, pdo=True),
-        Entry(QUICK_STOP_OPTION_CODE, 0, "Quick stop option code", I16, "rw",
-              DEFAULT_QUICK_STOP_OPTION_CODE),
-        Entry(MODES_OF_OPERATION, 0, "Modes of operation", I8, "rw", 0, pdo=True),
-        Entry(MODES_OF_OPERATION_DISPLAY, 0, "Modes of operation display", I8, "ro", None,
-              pdo=True),
-        Entry(POSITION_ACTUAL_VALUE, 0, "Position actual value", I32, "ro", None, pdo=True),
-        Entry(VELOCITY_ACTUAL_VALUE, 0, "Velocity actual value", I32, "ro", None, pdo=True),
-        Entry(TARGET_TORQUE, 0, "Target torque", I16, "rw", 0, pdo=True),
-        Entry(MAX_TORQUE, 0, "Max torque", U16, "rw", DEFAULT_MAX_TORQUE_PERMILLE, pdo=True),
-        Entry(MOTOR_RATED_TORQUE, 0, "Motor rated torque", U32, "rw",
-              DEFAULT_NOMINAL_CURRENT_MA * DEFAULT_TORQUE_CONSTANT_UNM_PER_A // 1000),
-        Entry(TORQUE_ACTUAL_VALUE, 0, "Torque actual value", I16, "ro", None, pdo=True),
-        Entry(SUPPORTED_DRIVE_MODES, 0, "Supported drive modes", U32, "ro",
-              SUPPORTED_MODES_BITS),
-    ]
-    ip = "Interpolation time period"
-    e += [
-        Entry(INTERPOLATION_TIME_PERIOD, 0, "Highest sub-index supported", U8, "const", 2,
-              record=ip),
-        Entry(INTERPOLATION_TIME_PERIOD, INTERPOLATION_TIME_VALUE_SUB,
-              "Interpolation time period value", U8, "rw", 1, record=ip),
-        Entry(INTERPOLATION_TIME_PERIOD, INTERPOLATION_TIME_INDEX_SUB,
-              "Interpolation time index", I8, "rw", -3, record=ip),
-    ]
-    return tuple(e)
-
-
-OBJECTS: tuple[Entry, ...] = _table()

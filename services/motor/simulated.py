@@ -1,7 +1,8 @@
 """A simulated Maxon EPOS4: a CiA 402 drive on a real CAN bus.
 
-``SimulatedEpos4`` is a ``canopen.LocalNode`` with the objects of ``objects.py``
-and the behaviour a master sees on the bus:
+``SimulatedEpos4`` is a ``canopen.LocalNode`` with the objects of ``epos4.eds``
+(loaded by ``od.py``, the same file as the master's) and the behaviour a master sees
+on the bus:
 
 - NMT: boot-up message, pre-operational, operational, stop, reset node and
   reset communication; heartbeat from 0x1017;
@@ -69,6 +70,26 @@ SDO_ABORT_VALUE_RANGE = 0x06090030  # CiA 301: value range of parameter exceeded
 NMT_STATE_CODES = {"INITIALISING": 0, "STOPPED": 4, "OPERATIONAL": 5, "PRE-OPERATIONAL": 127}
 
 
+def _od_var(od: canopen.ObjectDictionary, index: int, subindex: int) -> ODVariable:
+    item = od[index]
+    if isinstance(item, ODVariable):
+        return item
+    var = item[subindex]
+    assert isinstance(var, ODVariable)
+    return var
+
+
+_POWER_UP_OD = build_object_dictionary(1)
+
+
+def _power_up_value(index: int, subindex: int) -> int:
+    """The power-up value (``DefaultValue``) of an object in epos4.eds."""
+    default = _od_var(_POWER_UP_OD, index, subindex).default
+    if not isinstance(default, int):
+        raise ValueError(f"epos4.eds: 0x{index:04X}:{subindex:02X} has no integer DefaultValue")
+    return default
+
+
 @dataclass(frozen=True)
 class SimulatedDriveConfig:
     """Settings of the simulated drive.
@@ -78,15 +99,20 @@ class SimulatedDriveConfig:
     1 ms is slower so that tests through Python see the dynamics).
     ``counts_per_rev``: encoder increments per motor revolution, used only by
     ``set_shaft_motion``. ``nominal_current_a``, ``output_current_limit_a`` and
-    ``torque_constant_nm_per_a`` are the power-up values of 0x3001 (and 0x6076).
+    ``torque_constant_nm_per_a`` are the power-up values of 0x3001 (and 0x6076);
+    their defaults are epos4.eds's (a maxon EC 45 flat-like motor: 3.21 A nominal,
+    36.9 mNm/A).
     """
 
     node_id: int = 1
     current_time_constant_s: float = 0.001
     counts_per_rev: int = 4096
-    nominal_current_a: float = obj.DEFAULT_NOMINAL_CURRENT_MA / 1000.0
-    output_current_limit_a: float = obj.DEFAULT_OUTPUT_CURRENT_LIMIT_MA / 1000.0
-    torque_constant_nm_per_a: float = obj.DEFAULT_TORQUE_CONSTANT_UNM_PER_A / 1e6
+    nominal_current_a: float = _power_up_value(
+        obj.MOTOR_DATA, obj.MOTOR_NOMINAL_CURRENT_SUB) / 1000.0
+    output_current_limit_a: float = _power_up_value(
+        obj.MOTOR_DATA, obj.MOTOR_OUTPUT_CURRENT_LIMIT_SUB) / 1000.0
+    torque_constant_nm_per_a: float = _power_up_value(
+        obj.MOTOR_DATA, obj.MOTOR_TORQUE_CONSTANT_SUB) / 1e6
     #: the unit of 0x6076, Nm: 1e-6 (uNm) or 1e-3 (mNm, CiA 402's), for the master's
     #: check of which one a drive uses
     rated_torque_unit_nm: float = 1e-6
@@ -116,15 +142,6 @@ class _PdoConfig:
     last_data: bytes | None = None
 
 
-def _od_var(od: canopen.ObjectDictionary, index: int, subindex: int) -> ODVariable:
-    item = od[index]
-    if isinstance(item, ODVariable):
-        return item
-    var = item[subindex]
-    assert isinstance(var, ODVariable)
-    return var
-
-
 class SimulatedEpos4:
     """A simulated EPOS4 on ``network`` (a connected ``canopen.Network``).
 
@@ -144,8 +161,10 @@ class SimulatedEpos4:
         self._set_motor_defaults(od)
         self.node = canopen.LocalNode(self.config.node_id, od)
         self.node.add_read_callback(self._on_read)
-        # The heartbeat is ours (a thread sending frames), not canopen's NmtSlave's:
-        # that one needs the bus's send_periodic, which python-can-remote lacks.
+        # The heartbeat is ours (a thread sending frames), not canopen's NmtSlave's
+        # (the bus's send_periodic): the same thread runs the consumer watch of 0x1016,
+        # and on python-can-remote a periodic task runs in the server, where it outlives
+        # a killed drive process (see master.py's docstring).
         self.node._write_callbacks.remove(self.node.nmt.on_write)
         self.node.add_write_callback(self._on_write)
         self._heartbeat_period_s = 0.0
@@ -782,9 +801,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--current-time-constant-ms", type=float, default=1.0)
     parser.add_argument("--counts-per-rev", type=int, default=4096)
     parser.add_argument("--nominal-current-a", type=float,
-                        default=obj.DEFAULT_NOMINAL_CURRENT_MA / 1000)
+                        default=SimulatedDriveConfig.nominal_current_a)
     parser.add_argument("--torque-constant-nm-per-a", type=float,
-                        default=obj.DEFAULT_TORQUE_CONSTANT_UNM_PER_A / 1e6)
+                        default=SimulatedDriveConfig.torque_constant_nm_per_a)
     parser.add_argument("--log-level", default="INFO")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(),

@@ -7,8 +7,10 @@ import struct
 import time
 from collections.abc import Callable
 
+import can
 import canopen
 import pytest
+from can.interfaces.virtual import VirtualBus
 
 from common.errors import ConfigError, DeviceError, DeviceFaultError, DeviceTimeoutError
 from services.motor import objects as obj
@@ -276,3 +278,37 @@ def test_cycle_periods_written_to_the_drive(drive: SimulatedEpos4,
     assert probe.sdo[obj.INTERPOLATION_TIME_PERIOD][2].raw == -3
     assert probe.sdo[obj.CONSUMER_HEARTBEAT_TIME][1].raw == (127 << 16) | MasterConfig().watchdog_ms
     assert probe.sdo[obj.ABORT_CONNECTION_OPTION_CODE].raw == obj.AbortConnectionOption.QUICK_STOP
+
+
+class _FailingBus(VirtualBus):
+    """python-can's virtual bus whose sends fail while ``failing`` is set."""
+
+    failing = False
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.failing:
+            raise can.CanOperationError("bus off (test)")
+        super().send(msg, timeout)
+
+
+def test_a_failing_bus_is_counted_and_sync_resumes_with_it(
+        drive: SimulatedEpos4, can_channel: str) -> None:
+    bus = _FailingBus(channel=can_channel)
+    network = canopen.Network(bus)
+    network.NOTIFIER_CYCLE = 0.05
+    network.connect()
+    master = Epos4Master(network, MasterConfig(max_current_a=2.0))
+    try:
+        master.start()
+        master.set_current(0.5)
+        bus.failing = True
+        fb = wait_until(lambda: master.feedback.stale and master.feedback, 2.0, what="stale")
+        assert fb.fault == "no feedback from the drive"
+        assert master.send_errors > 0 and "bus off (test)" in (master.last_error or "")
+        syncs = drive.sync_count
+        bus.failing = False
+        wait_until(lambda: drive.sync_count > syncs + 5, 2.0, what="SYNC again")
+        assert master.wait_for(lambda fb: fb.enabled and abs(fb.current_a - 0.5) < 0.005, 2.0)
+    finally:
+        master.close()
+        network.disconnect()

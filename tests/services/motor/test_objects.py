@@ -1,9 +1,10 @@
-"""The object table and the object dictionary built from it."""
+"""The CiA 402 tables and the object dictionary loaded from epos4.eds."""
 
 from __future__ import annotations
 
 import pytest
-from canopen.objectdictionary import ODRecord, ODVariable
+from canopen.objectdictionary import ODRecord
+from canopen.profiles.p402 import State402
 
 from services.motor import objects as obj
 from services.motor.od import build_object_dictionary
@@ -53,18 +54,38 @@ def test_object_numbers_of_the_epos4() -> None:
     assert obj.Mode.CYCLIC_SYNC_TORQUE == 10
 
 
-def test_dictionary_holds_every_entry_with_node_relative_cob_ids() -> None:
+def test_dictionary_from_the_eds_has_node_relative_cob_ids() -> None:
     od = build_object_dictionary(5)
-    for entry in obj.OBJECTS:
-        item = od[entry.index]
-        var = item if isinstance(item, ODVariable) else item[entry.subindex]
-        assert var.name == entry.name
+    assert od.node_id == 5
     assert isinstance(od[0x1800], ODRecord)
     assert od[0x1800][1].default == 0x185
     assert od[0x1401][1].default == (0x305 | obj.PDO_DISABLED)
     assert od[obj.COB_ID_EMCY].default == 0x85
-    assert od[obj.DEVICE_TYPE].default & 0xFFFF == 402
+    assert od[obj.DEVICE_TYPE].default == obj.DEVICE_TYPE_SERVO_402
     assert od[obj.SUPPORTED_DRIVE_MODES].default & (1 << 9)  # CST
+    assert od[obj.INTERPOLATION_TIME_PERIOD][obj.INTERPOLATION_TIME_INDEX_SUB].default == -3
+    assert od[obj.ABORT_CONNECTION_OPTION_CODE].default == obj.DEFAULT_ABORT_CONNECTION_OPTION
+    # each call parses anew: the simulator changes its own defaults
+    assert build_object_dictionary(5) is not od
+
+
+def test_state_tables_are_canopens_p402() -> None:
+    """The statusword masks are p402's, and each enable step is p402's transition."""
+    for state in obj.State:
+        assert obj.STATE_MASKS[state] == State402.SW_MASK[obj.p402_name(state)]
+    steps = {state: obj.controlword_toward_enabled(state) for state in obj.State}
+    assert steps == {
+        obj.State.NOT_READY_TO_SWITCH_ON: 0x0000,  # automatic; p402 writes 0
+        obj.State.SWITCH_ON_DISABLED: obj.CW_SHUTDOWN,
+        obj.State.READY_TO_SWITCH_ON: obj.CW_SWITCH_ON,
+        obj.State.SWITCHED_ON: obj.CW_ENABLE_OPERATION,
+        obj.State.QUICK_STOP_ACTIVE: obj.CW_DISABLE_VOLTAGE,
+        obj.State.OPERATION_ENABLED: None,
+        obj.State.FAULT_REACTION_ACTIVE: None,  # the master waits
+        obj.State.FAULT: None,  # the master's own edge: 0x0000, then 0x0080
+    }
+    assert (obj.CW_SHUTDOWN, obj.CW_SWITCH_ON, obj.CW_ENABLE_OPERATION, obj.CW_QUICK_STOP,
+            obj.CW_DISABLE_VOLTAGE, obj.CW_FAULT_RESET) == (0x06, 0x07, 0x0F, 0x02, 0x00, 0x80)
 
 
 def test_bad_node_id_is_refused() -> None:
