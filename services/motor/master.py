@@ -47,7 +47,9 @@ leave a current on.
 Cyclic traffic is canopen's: ``network.sync.start(period)`` for SYNC,
 ``rpdo[1].start(period)`` for RPDO1 (a controlword or set-point change writes the
 PDO's variables, which call ``pdo.update()``: the running task sends the new data
-from its next frame on, at the same period) and ``network.send_periodic`` for the
+from its next frame on, at the same period; the change also goes out at once by
+``pdo.transmit()``, at most once a SYNC period, so that it is applied at the next
+SYNC whatever the phase of the two tasks) and ``network.send_periodic`` for the
 heartbeat. All three are python-can ``send_periodic`` tasks: the kernel's
 broadcast manager on SocketCAN, a python-can thread per task in this process
 elsewhere (``virtual``, the loopback UDP bus, python-can-remote: see below).
@@ -146,7 +148,13 @@ class MasterConfig:
     an incremental encoder: 4 x lines). ``gear_ratio``: motor revolutions per
     pinion revolution. ``pinion_radius_m``: pitch radius of the pinion that moves
     the finger; position_m = counts / counts_per_rev / gear_ratio * 2 pi r.
-    ``feedback_timeout_s``: TPDO silence after which the feedback is stale.
+    ``feedback_timeout_s``: TPDO silence after which the feedback is stale (motor/state
+    says ``enabled`` false, ``fault`` "no feedback from the drive": a report; the
+    drive's own watch of the master is 0x1016). 0.5 s, 50 TPDOs at 100 Hz, as the
+    motor service's command timeout: 0.2 s reported a silence once in the 30-minute
+    soak at a load average of 4.7 on 2 cores (docs/faults.md, "Soak"), where the
+    simulated drive and the master are Python processes that can be descheduled
+    that long (which of the two it was is not known).
     ``heartbeat_ms``: heartbeat period of the drive (0x1017) and of the master,
     which sends its own as node ``master_node_id``. ``watchdog_ms``: the drive's
     heartbeat consumer time for the master (0x1016:01): how long the drive keeps
@@ -170,7 +178,7 @@ class MasterConfig:
     sdo_timeout_s: float = 0.5
     state_timeout_s: float = 2.0
     heartbeat_ms: int = 100
-    feedback_timeout_s: float = 0.2
+    feedback_timeout_s: float = 0.5
     master_node_id: int = 127
     watchdog_ms: int = 30000
     abort_connection_option: int = int(obj.AbortConnectionOption.QUICK_STOP)
@@ -293,6 +301,7 @@ class Epos4Master:
         self._rpdo_lock = threading.Lock()  # one writer of RPDO1 at a time: the last wins
         self._rpdo_content: tuple[int, int] | None = None  # (controlword, per mille) in RPDO1
         self._cyclic = False  # the SYNC and RPDO1 tasks run
+        self._sent_at_once_in = -1  # the TPDO1 count when a change last went out at once
         self._heartbeat: PeriodicMessageTask | None = None
         self._deadline_changed = threading.Condition(self._lock)
         self._raw: dict[str, int] = {}
@@ -850,12 +859,21 @@ class Epos4Master:
         return True
 
     def _update_rpdo(self) -> None:
-        """Hand a changed controlword or set-point to the running RPDO1 task."""
+        """Hand a changed controlword or set-point to the running RPDO1 task, and
+        send it at once as well, at most once a SYNC period (counted by TPDO1)."""
         with self._rpdo_lock:
             if not self._cyclic:  # not yet started (no motor data), or being set up again
                 return
             try:
-                self._fill_rpdo()
+                if not self._fill_rpdo():
+                    return
+                with self._lock:
+                    period = self._tpdo1_count
+                if period != self._sent_at_once_in:
+                    # The periodic RPDO1 and SYNC are two tasks started together: where
+                    # scheduling swaps them, a change would wait a SYNC more.
+                    self.node.rpdo[1].transmit()
+                    self._sent_at_once_in = period
             except Exception as err:  # noqa: BLE001 -- python-can-remote raises its own types
                 self._rpdo_content = None  # written again with the next change
                 self._count_send_error(err)
