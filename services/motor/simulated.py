@@ -49,7 +49,7 @@ import struct
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from types import FrameType
 from typing import Any
 
@@ -59,6 +59,7 @@ from canopen.objectdictionary import ODVariable
 
 from common.canbus import add_can_args, open_bus
 from common.children import StopRequest
+from common.settings import Flag, add_args, from_args, nested
 from services.motor import objects as obj
 from services.motor.od import build_object_dictionary
 
@@ -792,18 +793,27 @@ def _open_network(args: argparse.Namespace) -> canopen.Network:
     return network
 
 
+@dataclass(frozen=True)
+class _StandaloneDrive:
+    """The standalone drive's settings: SimulatedDriveConfig's fields, their help here."""
+
+    drive: SimulatedDriveConfig = nested(SimulatedDriveConfig, flags={
+        "node_id": Flag("CANopen node id, 1..127"),
+        "current_time_constant_s": Flag("first-order time constant of the current loop, ms",
+                                        name="current-time-constant-ms", scale=1000.0),
+        "counts_per_rev": Flag("encoder increments per motor revolution"),
+        "nominal_current_a": Flag("the motor's nominal current (0x3001), A; the output current "
+                                  "limit is twice it"),
+        "torque_constant_nm_per_a": Flag("the motor's torque constant (0x3001), N*m/A"),
+    })
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run a simulated EPOS4 until SIGINT/SIGTERM; returns the exit code."""
     parser = argparse.ArgumentParser(prog="python -m services.motor.simulated",
                                      description="A simulated Maxon EPOS4 (CiA 402) on CAN.")
     add_can_args(parser)
-    parser.add_argument("--node-id", type=int, default=1)
-    parser.add_argument("--current-time-constant-ms", type=float, default=1.0)
-    parser.add_argument("--counts-per-rev", type=int, default=4096)
-    parser.add_argument("--nominal-current-a", type=float,
-                        default=SimulatedDriveConfig.nominal_current_a)
-    parser.add_argument("--torque-constant-nm-per-a", type=float,
-                        default=SimulatedDriveConfig.torque_constant_nm_per_a)
+    add_args(parser, _StandaloneDrive)
     parser.add_argument("--log-level", default="INFO")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(),
@@ -811,13 +821,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.log_level.upper() != "DEBUG":
         logging.getLogger("canopen").setLevel(logging.WARNING)
     try:
-        config = SimulatedDriveConfig(
-            node_id=args.node_id,
-            current_time_constant_s=args.current_time_constant_ms / 1000.0,
-            counts_per_rev=args.counts_per_rev,
-            nominal_current_a=args.nominal_current_a,
-            output_current_limit_a=2 * args.nominal_current_a,
-            torque_constant_nm_per_a=args.torque_constant_nm_per_a)
+        flags = from_args(_StandaloneDrive, args).drive
+        config = replace(flags, output_current_limit_a=2 * flags.nominal_current_a)
     except ValueError as err:
         parser.error(str(err))
     stop = StopRequest()  # set by the signal handler: no lock (see StopRequest)
