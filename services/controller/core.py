@@ -6,9 +6,9 @@ lowered on bad data); before the first valid estimate the start-up grip is
 commanded; the current is clamped to the drive's limit. With ``own_grip_guard``
 (for the per-frame inversion, whose reading of a contact with memory rises with
 the grip), at a steady load a phi that rose only because the grip rose is bounded
-to what physics allows (common.control.OwnGripGuard). The feed-forward reads mu at
-phi + ``mu_confidence_sigmas`` phi_std, so the grip it sets holds phi's upper
-confidence bound, not its estimate, at phi_d.
+to what physics allows (common.control.OwnGripGuard). Under the start-up grip's
+handover the feed-forward reads mu at phi + ``mu_confidence_sigmas`` phi_std, up to
+phi_d: an uncertain estimate there holds more grip.
 """
 
 from __future__ import annotations
@@ -48,9 +48,11 @@ HANDOVER_LOAD_N = 0.5
 #: below this phi the friction estimate f_l / (phi f_n) is too ill-conditioned to use
 MIN_PHI_FOR_FRICTION = 0.05
 
-#: feedforward: mu is read at the phi this many of the estimate's own sigmas (phi_std)
-#: above the estimate (a one-sided 84 % bound at 1), so the grip puts phi's upper bound,
-#: not its middle, at phi_d: an uncertain estimate holds more grip, a sharp one the same
+#: feedforward, under the start-up grip's handover: mu is read at the phi this many of
+#: the estimate's own sigmas (phi_std) above the estimate (a one-sided 84 % bound at 1),
+#: capped at phi_d (GripController._upper_phi): an estimate of a contact the floor
+#: over-grips, where phi is poorly observable, holds the grip the bound allows, so the
+#: load that then grows past the handover meets enough grip
 MU_CONFIDENCE_SIGMAS = 1.0
 
 
@@ -155,12 +157,12 @@ class GripController:
             phi = self.guard.phi(phi, tangential_force_n, f_n)
         s = self.settings
         if s.law == "feedforward":
-            # mu at its lower confidence bound: the phi the estimate allows at
-            # mu_confidence_sigmas above it. Where phi is poorly observable (a standing
-            # small load, phi ~0.1) the history estimate's phi_std is a fifth of phi and
-            # more, and the grip the load then ramps onto is the one that bound holds;
-            # the weight stays the estimate's own, (phi / phi_std)^2.
-            phi_upper = self._upper_phi(phi, phi_std)
+            # Under the handover, mu at its lower confidence bound (_upper_phi): there
+            # phi is poorly observable (a standing small load the floor over-grips, phi
+            # ~0.1; the history estimate's phi_std a fifth of phi and more), and the
+            # grip the load then ramps onto is the one that bound holds. The weight
+            # stays the estimate's own, (phi / phi_std)^2.
+            phi_upper = self._upper_phi(phi, phi_std, tangential_force_n)
             mu_measured = friction_estimate(tangential_force_n, phi_upper, f_n)
             if mu_measured is not None and phi >= MIN_PHI_FOR_FRICTION:
                 self.mu_hat = self.friction.update(mu_measured, phi, phi_std)
@@ -184,12 +186,17 @@ class GripController:
             self.grip_force_n = grip_step(self.grip_force_n, phi, dt_s, s)
         return Decision(self.grip_force_n, self.current_a(), True, None, self.mu_hat)
 
-    def _upper_phi(self, phi: float, phi_std: float | None) -> float:
-        """phi plus ``mu_confidence_sigmas`` of its one-sigma error (phi itself when the
-        estimate gives none)."""
-        if phi_std is None or not (math.isfinite(phi_std) and phi_std > 0):
+    def _upper_phi(self, phi: float, phi_std: float | None, load_n: float) -> float:
+        """The phi the feed-forward reads mu at. Under the start-up grip's handover
+        (``load_n`` below HANDOVER_LOAD_N: the floor over-grips, or just did, so phi is
+        far below the target, where one frame says little of mu) and below the target:
+        phi plus ``mu_confidence_sigmas`` of its one-sigma error, up to the target itself.
+        Elsewhere, and for an estimate without an error, phi: past the handover the
+        loop runs near phi_d, where the estimate is sharp and a bound would only hold
+        the settled grip above the target's."""
+        if phi_std is None or not (math.isfinite(phi_std) and phi_std > 0) or not load_n < HANDOVER_LOAD_N:
             return phi
-        return phi + self.mu_confidence_sigmas * phi_std
+        return max(phi, min(phi + self.mu_confidence_sigmas * phi_std, self.settings.phi_target))
 
     def on_gross_slip(self, stamp_ns: int) -> Decision:
         """The reflex: the dot moved, so the object slides. Grip (1 + gain) times harder

@@ -87,7 +87,7 @@ def test_an_over_grip_relaxes_even_where_phi_cannot_be_inverted():
         c.on_estimate(-0.03, True, t0 + i * 40 * MS, 1.37, t0 + i * 40 * MS + MS, normal_force_n=start,
                       phi_std=0.02)
         c.on_load(1.37, t0 + i * 40 * MS + MS)
-    assert c.friction.mu_hat > 0.14 * 2.5
+    assert c.friction.mu_hat is not None and c.friction.mu_hat > 0.14 * 2.5
     assert c.grip_force_n < 0.5 * start
 
 
@@ -123,22 +123,34 @@ def _settled_grip(phi_std_rel: float, sigmas: float, mu_read: float = 1.0, load_
 
 
 @pytest.mark.parametrize("rel", [0.02, 0.1, 0.25])
-def test_the_feed_forward_holds_the_upper_bound_of_phi_at_the_target(rel):
-    """mu is read at phi + k phi_std: at a steady load the grip settles where phi's upper
-    bound, not phi, is phi_d, so the more uncertain the estimate, the more grip."""
+def test_past_the_handover_the_feed_forward_holds_the_estimate_at_the_target(rel):
+    """At a load past the start-up grip's handover the loop runs near phi_d, where the
+    bound would only hold the settled grip above the target's: phi itself is read."""
     c = _settled_grip(rel, 1.0)
-    phi = 1.0 / (1.0 * c.grip_force_n)
-    assert phi * (1.0 + rel) == pytest.approx(0.2, rel=1e-3)
-    exact = _settled_grip(rel, 0.0)
-    assert 1.0 / exact.grip_force_n == pytest.approx(0.2, rel=1e-3)
-    assert c.grip_force_n == pytest.approx(exact.grip_force_n * (1.0 + rel), rel=1e-3)
+    assert 1.0 / c.grip_force_n == pytest.approx(0.2, rel=1e-3)
+
+
+def test_under_the_handover_an_uncertain_estimate_holds_more_grip():
+    """0.3 N, the floor over-gripping: mu is read at phi + phi_std, up to phi_d."""
+    def mu_after(rel, sigmas):
+        c = GripController(ControlSettings(law="feedforward", gain=0.5), Transmission(), initial_grip_force_n=8.0,
+                           mu_prior=1.0, mu_confidence_sigmas=sigmas)
+        for i in range(1, 200):
+            t = i * 40 * MS
+            c.on_load(0.3, t)
+            phi = 0.3 / (1.0 * c.grip_force_n)
+            c.on_estimate(phi, True, t, 0.3, t + MS, normal_force_n=c.grip_force_n, phi_std=rel * phi)
+        return c.friction.mu_hat
+    assert mu_after(0.2, 0.0) == pytest.approx(1.0, rel=1e-6)
+    assert mu_after(0.2, 1.0) == pytest.approx(1.0 / 1.2, rel=1e-3)
+    assert mu_after(0.02, 1.0) == pytest.approx(1.0 / 1.02, rel=1e-3)
 
 
 def test_an_uncertain_mu_read_at_a_small_load_holds_more_grip_when_the_load_ramps():
     """The residual-load case of issue 13: under a standing 0.3 N the history estimate
     reads mu 1.05 (true 0.8) with phi_std a fifth of phi; the feed-forward then takes
     the ramp with what it read. At mu's lower bound the true phi stays within
-    phi_d + 0.05 on the ramp; at the estimate itself it reached 0.26."""
+    phi_d + 0.05 on the ramp; at the estimate itself it reaches 0.26."""
     true_mu, read_mu, rel = 0.8, 1.05, 0.225
     peaks = {}
     for sigmas in (0.0, 1.0):
@@ -151,7 +163,7 @@ def test_an_uncertain_mu_read_at_a_small_load_holds_more_grip_when_the_load_ramp
             t = int(t_s * 1e9)
             c.on_load(load, t)
             true_phi = load / (true_mu * c.grip_force_n)
-            if t_s < 12:  # the estimate read during the hold, until the ramp makes mu observable
+            if t_s < 10:  # the estimates of the hold; the ramp meets the grip they left
                 phi = load / (read_mu * c.grip_force_n)
                 c.on_estimate(phi, True, t, load, t + MS, normal_force_n=c.grip_force_n, phi_std=rel * phi)
             peak = max(peak, true_phi)

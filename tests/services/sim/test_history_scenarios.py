@@ -62,20 +62,23 @@ def test_a_load_from_the_first_frame_is_estimated(tmp_path) -> None:
     assert max(st.peak_phi for st in result.summary.steps) <= 0.2 + 0.05
 
 
-def test_a_residual_load_at_registration_and_a_grip_lowered_under_it(tmp_path) -> None:
+@pytest.mark.parametrize("mu", [0.55, 0.8])
+def test_a_residual_load_at_registration_and_a_grip_lowered_under_it(tmp_path, mu: float) -> None:
     """0.3 N on the contact from the first frame: the template is registered under it
     and compensated, then the feed-forward law lowers the grip under the standing
     load, where a memoryless contact and one with memory read different mu from the
     same frames (scored alike): the estimate takes the lower mu, so the grip is
-    enough when the load then ramps (before, true phi reached 0.286 at mu 0.55)."""
-    scn = load_scenario("paper-fig9", _overrides(law="feedforward", mu=0.55, duration=14.0,
+    enough when the load then ramps (before, true phi reached 0.286 at mu 0.55).
+    At mu 0.8 the hold still reads mu 1.0-1.1 with phi_std a fifth of phi; the
+    feed-forward reads mu at phi + phi_std, so the grip holds (0.252 at the estimate)."""
+    scn = load_scenario("paper-fig9", _overrides(law="feedforward", mu=mu, duration=14.0,
                                                  load_profile="0:0.3,10:0.3,12:1.5"))
     result = run(scn, tmp_path / "residual.mcap", lockstep=True, progress=False)
     errors, _ = _errors(result.mcap)
     assert len(errors) > 200
     rms = math.sqrt(float(np.mean(errors**2)))
     peak = max(st.peak_phi for st in result.summary.steps)
-    print(f"residual 0.3 N, mu 0.55: RMS {rms:.4f} over {len(errors)} valid estimates, peak phi {peak:.3f}")
+    print(f"residual 0.3 N, mu {mu}: RMS {rms:.4f} over {len(errors)} valid estimates, peak phi {peak:.3f}")
     assert rms <= 0.03
     assert result.summary.gross_slip_events == 0
     assert peak <= 0.2 + 0.05
