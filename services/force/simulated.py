@@ -46,6 +46,7 @@ import can
 import numpy as np
 
 from common.canbus import add_can_args, open_bus
+from common.settings import Flag, add_args, from_args, int_auto, nested, setting
 from services.force import netcanoem as table
 from services.force import protocol
 from services.force.netcanoem import Opcode
@@ -355,10 +356,6 @@ def _floats(text: str) -> tuple[float, ...]:
     return values
 
 
-def _int_auto(text: str) -> int:
-    return int(text, 0)
-
-
 def _firmware(text: str) -> FirmwareVersion:
     try:
         major, minor, build = (int(v) for v in text.split("."))
@@ -373,55 +370,36 @@ def _firmware(text: str) -> FirmwareVersion:
     return FirmwareVersion(major, minor, build)
 
 
+@dataclass(frozen=True)
+class _StandaloneBoard:
+    """The standalone board's settings: SimulatedBoardConfig's fields (their help
+    here) and the constant load it reports."""
+
+    board: SimulatedBoardConfig = nested(SimulatedBoardConfig, flags={
+        "base_id": Flag("board base ID, 0x00..0x7f (0x20 is the factory setting: IDs "
+                        "0x200..0x20f)", parse=int_auto, show="0x20"),
+        "firmware": Flag("firmware version MAJOR.MINOR.BUILD the board reports and behaves as "
+                         "(before 3.7: no counts per unit, no unit codes)", parse=_firmware),
+        "noise_counts": Flag("Gaussian gauge noise, standard deviation in counts"),
+        "serial": Flag("serial number (8 ASCII max)"),
+    })
+    force_n: tuple[float, ...] = setting((0.0, 0.0, 0.0), "constant force fx,fy,fz in N",
+                                         parse=_floats, show="0,0,0")
+    torque_nm: tuple[float, ...] = setting((0.0, 0.0, 0.0), "constant torque tx,ty,tz in N*m",
+                                           parse=_floats, show="0,0,0")
+    load_after: int = setting(0, "report zero load for the first N gauge requests, then "
+                              "--force-n/--torque-nm (lets a tare see the unloaded sensor)",
+                              metavar="N")
+    status: int = setting(0, "status word to report, e.g. 0x8040", parse=int_auto)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m services.force.simulated",
         description="A simulated ATI Net CAN OEM F/T board answering on a python-can bus.",
     )
     add_can_args(parser)
-    parser.add_argument(
-        "--base-id",
-        type=_int_auto,
-        default=table.DEFAULT_BASE_ID,
-        help="board base ID, 0x00..0x7f (default 0x20, the factory setting: IDs 0x200..0x20f)",
-    )
-    parser.add_argument(
-        "--firmware",
-        type=_firmware,
-        default=None,
-        help="firmware version MAJOR.MINOR.BUILD the board reports and behaves as "
-        "(before 3.7: no counts per unit, no unit codes; default 3.8.0)",
-    )
-    parser.add_argument(
-        "--force-n",
-        type=_floats,
-        default=(0.0, 0.0, 0.0),
-        help="constant force fx,fy,fz in N (default 0,0,0)",
-    )
-    parser.add_argument(
-        "--torque-nm",
-        type=_floats,
-        default=(0.0, 0.0, 0.0),
-        help="constant torque tx,ty,tz in N*m (default 0,0,0)",
-    )
-    parser.add_argument(
-        "--load-after",
-        type=int,
-        default=0,
-        metavar="N",
-        help="report zero load for the first N gauge requests, then --force-n/--torque-nm "
-        "(lets a tare see the unloaded sensor; default 0)",
-    )
-    parser.add_argument(
-        "--noise-counts",
-        type=float,
-        default=0.0,
-        help="Gaussian gauge noise, standard deviation in counts (default 0)",
-    )
-    parser.add_argument(
-        "--status", type=_int_auto, default=0, help="status word to report, e.g. 0x8040 (default 0)"
-    )
-    parser.add_argument("--serial", default="FT24117", help="serial number (8 ASCII max)")
+    add_args(parser, _StandaloneBoard)
     parser.add_argument("--log-level", default="INFO")
     return parser
 
@@ -430,21 +408,18 @@ def main(argv: list[str] | None = None) -> int:
     """Run the simulated board until SIGINT/SIGTERM; returns the exit code."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(message)s")
-    config = SimulatedBoardConfig(
-        base_id=args.base_id, noise_counts=args.noise_counts, serial=args.serial
-    )
-    if args.firmware is not None:
-        config.firmware = args.firmware
+    standalone = from_args(_StandaloneBoard, args)
+    config = standalone.board
     bus = open_bus(args)
     try:
-        load = tuple(args.force_n) + tuple(args.torque_nm)
+        load = tuple(standalone.force_n) + tuple(standalone.torque_nm)
         source = (
-            scripted([(args.load_after, (0.0,) * 6), (1, load)])
-            if args.load_after > 0
+            scripted([(standalone.load_after, (0.0,) * 6), (1, load)])
+            if standalone.load_after > 0
             else constant(load)
         )
         board = SimulatedNetCanOem(bus, config, source)
-        board.status = args.status
+        board.status = standalone.status
 
         def _on_signal(signum: int, _frame: FrameType | None) -> None:
             log.info("signal %s: stopping", signum)
