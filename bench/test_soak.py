@@ -12,8 +12,8 @@ Every process real, as ``slipgrip scenario sine`` runs it (services.sim.realtime
 - recorder gaps: per key, seq steps over 1 in the recording and the recorder's own
   "messages missing" lines, target none;
 - watchdog trips, by kind: the motor's command timeout ("no current command"), a
-  drive's lost heartbeat of its master, an EMCY, "no feedback from the drive", and
-  gross slips, logged during the load (the end-of-run estop releases the object:
+  drive's lost heartbeat of its master, an EMCY, "no feedback from the drive", the
+  force service's "F/T sensor fault" (no reply to 10 polls in a row), and gross slips, logged during the load (the end-of-run estop releases the object:
   its gross slip is not counted), target none;
 - the recorder's own losses from the file's ``recorder`` metadata (runtime drops,
   backlog drops, seq gaps) and the MCAP summary it held (chunk indexes: the one part
@@ -41,6 +41,7 @@ from collections import defaultdict
 from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -63,6 +64,8 @@ TRIP_KINDS = {  # kind -> the log line that says it
     "emcy": re.compile(r"EMCY"),
     "drive_feedback_lost": re.compile(r"no feedback from the drive"),
     "gross_slip": re.compile(r"gross slip"),
+    # the force service's poll watchdog: no reply from the board to 10 polls in a row
+    "force_poll_timeout": re.compile(r"F/T sensor fault"),
 }
 # the run, plus start-up (about a minute on a loaded machine), the read-back and the
 # stop; pyproject's 300 s would end any run over about 4 minutes of load
@@ -142,13 +145,13 @@ def _summary_size(path: Path) -> tuple[int, int, float]:
 
 def _memory_lines(log: Path) -> list[dict[str, float]]:
     """The recorder's "memory:" log lines (every 60 s), as dicts with ``t_ns``."""
-    out = []
+    out: list[dict[str, float]] = []
     if not log.exists():
         return out
     for line in log.read_text(errors="replace").splitlines():
         if "recorder: memory: " not in line:
             continue
-        fields = {"t_ns": _log_time_ns(line)}
+        fields: dict[str, float] = {"t_ns": _log_time_ns(line)}
         for part in line.split("memory: ", 1)[1].split(", "):
             name, _, value = part.rpartition(" ")
             try:
@@ -238,7 +241,7 @@ def test_soak() -> None:
     print("RSS MB (warm -> end of load, growth, target under 10 %; least-squares slope after warm "
           "and over the second half: a plateau has a second-half slope near 0; peak; medians of "
           "the first and the last 5 minutes after warm, their growth):")  # fmt: skip
-    memory: dict[str, dict[str, float]] = {}
+    memory: dict[str, dict[str, Any]] = {}  # a JSON record: figures and a series
     for name in sorted(warm):
         if name in end:
             growth = 100 * (end[name] / warm[name] - 1)

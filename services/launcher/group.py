@@ -64,6 +64,17 @@ class ServiceStartError(SlipgripError, RuntimeError):
     tail of their logs."""
 
 
+#: the niceness ``slipgrip up`` and the real-time runner give the rig's processes (all
+#: but the recorder, see ``ProcessGroup.start``'s ``background``): the control chain's
+#: deadlines (the motor's command timeout, the drive's feedback, the force service's
+#: poll replies) are kept ahead of whatever else the machine runs. Without it, in the
+#: 30-minute soak at a load average of 12-14 from other work on 2 cores, the force
+#: service missed its poll replies and the motor its commands (docs/faults.md, "Priority")
+RIG_NICE = -10
+#: the services that run at niceness 0 under ``slipgrip up``: nothing waits on them
+BACKGROUND_SERVICES = frozenset({"recorder"})
+
+
 @dataclass
 class _Entry:
     name: str
@@ -74,6 +85,26 @@ class _Entry:
     module: str = ""
     argv: tuple[str, ...] = ()
     env: dict[str, str] | None = None
+    #: its niceness (``ProcessGroup``'s ``nice``, 0 for a background process)
+    nice: int = 0
+
+
+def _child_setup(nice: int) -> Callable[[], None] | None:
+    """The ``preexec_fn`` of a child: SIGTERM when the launcher dies, and niceness
+    ``nice`` (absolute) before it runs, so every thread it starts has it. Without the
+    right to raise a priority (CAP_SYS_NICE, RLIMIT_NICE) the child keeps the
+    launcher's; ``ProcessGroup`` reads it back and says so."""
+    die = die_with_parent()
+    if nice == 0:
+        return die
+
+    def setup() -> None:
+        if die is not None:
+            die()
+        with contextlib.suppress(OSError):  # refused: the parent reads it back and logs
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+
+    return setup
 
 
 def _accepts_tcp(port: int) -> bool:
@@ -140,10 +171,15 @@ class ProcessGroup:
     """
 
     def __init__(
-        self, rig: str = keys.DEFAULT_RIG, log_dir: Path | None = None, credentials: Path | None = None
+        self, rig: str = keys.DEFAULT_RIG, log_dir: Path | None = None, credentials: Path | None = None,
+        nice: int = 0,
     ) -> None:
         keys.prefix(rig)  # raises ValueError on a bad rig name
+        if not -20 <= nice <= 19:
+            raise ValueError(f"nice {nice}: must be in -20..19")
         self.rig = rig
+        self.nice = nice
+        self._nice_refused = False
         self.credentials = credentials
         self._own_log_dir = log_dir is None
         self.log_dir = Path(tempfile.mkdtemp(prefix="slipgrip-")) if log_dir is None else Path(log_dir)
@@ -254,9 +290,12 @@ class ProcessGroup:
         zenoh: bool = True,
         env: dict[str, str] | None = None,
         identity: str | None = None,
+        background: bool = False,
     ) -> subprocess.Popen[bytes]:
         """Run ``sys.executable -m MODULE *ARGS --rig RIG --connect ROUTER`` with its
-        stdout and stderr in ``log_dir/NAME.log``; returns the Popen at once.
+        stdout and stderr in ``log_dir/NAME.log``; returns the Popen at once. It runs
+        at the group's ``nice``, or at 0 with ``background`` (a process whose delays
+        nothing waits on, such as the recorder, with its backlog).
 
         ``zenoh=False`` leaves out ``--rig``/``--connect`` (for programs without
         zenoh, such as the CAN device simulators). The router is started first if it
@@ -271,7 +310,7 @@ class ProcessGroup:
             argv += ["--rig", self.rig, "--connect", router]
             if self.credentials is not None:
                 argv += [*self._credential_args(), "--zenoh-user", identity or name]
-        proc = self._spawn(name, module, argv, env)
+        proc = self._spawn(name, module, argv, env, nice=0 if background else self.nice)
         log.info("started %s: %s (pid %s)", name, " ".join([module, *argv]), proc.pid)
         return proc
 
@@ -279,13 +318,30 @@ class ProcessGroup:
         return [] if self.credentials is None else ["--credentials", str(self.credentials)]
 
     def _spawn(
-        self, name: str, module: str, argv: list[str], env: dict[str, str] | None = None
+        self, name: str, module: str, argv: list[str], env: dict[str, str] | None = None,
+        nice: int | None = None,
     ) -> subprocess.Popen[bytes]:
         self._check_new(name)
-        entry = _Entry(name, log_path=self.log_dir / f"{name}.log", module=module, argv=tuple(argv), env=env)
+        entry = _Entry(name, log_path=self.log_dir / f"{name}.log", module=module, argv=tuple(argv), env=env,
+                       nice=self.nice if nice is None else nice)
         entry.proc = self._popen(entry, "wb")
         self._entries.append(entry)
+        self._check_nice(entry)
         return entry.proc
+
+    def _check_nice(self, entry: _Entry) -> None:
+        """Log once per group when a child could not get its niceness."""
+        if entry.nice == 0 or entry.proc is None or self._nice_refused:
+            return
+        try:
+            got = os.getpriority(os.PRIO_PROCESS, entry.proc.pid)
+        except OSError:
+            return  # gone already: its exit is reported elsewhere
+        if got != entry.nice:
+            self._nice_refused = True
+            log.warning("%s runs at niceness %d, not %d: raising a priority needs CAP_SYS_NICE "
+                        "or RLIMIT_NICE (ulimit -e); on a loaded machine its watchdogs may trip "
+                        "(docs/faults.md, \"Priority\"); --nice 0 silences this", entry.name, got, entry.nice)
 
     @staticmethod
     def _popen(entry: _Entry, mode: str) -> subprocess.Popen[bytes]:
@@ -306,7 +362,7 @@ class ProcessGroup:
                 # Its own session: a Ctrl-C at the terminal reaches the launcher only,
                 # which stops the services in order.
                 start_new_session=True,
-                preexec_fn=die_with_parent(),  # SIGTERM if the launcher dies, even by SIGKILL
+                preexec_fn=_child_setup(entry.nice),  # SIGTERM if the launcher dies, even by SIGKILL
             )
 
     def returncode(self, name: str) -> int | None:

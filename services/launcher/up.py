@@ -32,7 +32,14 @@ from common.children import StopRequest
 from common.errors import ConfigError, SlipgripError
 from common.messages import SimTruth, decode
 from common.runtime import enable_stack_dumps, query
-from services.launcher.group import POLL_S, ROUTER, ProcessGroup, ServiceStartError
+from services.launcher.group import (
+    BACKGROUND_SERVICES,
+    POLL_S,
+    RIG_NICE,
+    ROUTER,
+    ProcessGroup,
+    ServiceStartError,
+)
 from services.launcher.plan import (
     DEFAULT_COMPOSE,
     PROFILES,
@@ -71,8 +78,22 @@ def _build_parser() -> argparse.ArgumentParser:
                         "$XDG_STATE_HOME/slipgrip/<rig>/zenoh-credentials, mode 0600)")
     parser.add_argument("--no-access-control", action="store_true",
                         help="no authentication and no access-control lists (docs/security.md)")
+    parser.add_argument("--nice", type=_niceness, default=RIG_NICE, metavar="N",
+                        help="niceness of every process but the recorder (default %(default)s: ahead of "
+                        "the machine's other work; needs CAP_SYS_NICE or RLIMIT_NICE, else they run "
+                        "at normal priority with a warning; 0: off)")
     parser.add_argument("--list", action="store_true", help="print what would run, start nothing")
     return parser
+
+
+def _niceness(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not -20 <= value <= 19:
+        raise argparse.ArgumentTypeError(f"{value}: a niceness is -20..19")
+    return value
 
 
 def _substitute(args: tuple[str, ...], channels: dict[str, str]) -> list[str]:
@@ -258,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"slipgrip up: profile {args.profile}, rig {args.rig}, logs in {log_dir}", flush=True)
     print(f"slipgrip up: access control {'off' if credentials is None else f'on, credentials {credentials}'}",
           flush=True)
-    group = ProcessGroup(rig=args.rig, log_dir=log_dir, credentials=credentials)
+    group = ProcessGroup(rig=args.rig, log_dir=log_dir, credentials=credentials, nice=args.nice)
     try:
         channels: dict[str, str] = {}
 
@@ -278,7 +299,8 @@ def main(argv: list[str] | None = None) -> int:
                 channels[s.can_channel] = server.channel
                 print(f"  {s.key:<12} CAN bus {server.channel}", flush=True)
             else:
-                group.start(s.name, s.module, _substitute(s.args, channels))
+                group.start(s.name, s.module, _substitute(s.args, channels),
+                            background=s.name in BACKGROUND_SERVICES)
         group.wait_alive([s.name for s in plan if s.role == "service"], args.timeout_s, on_alive=alive_line)
         if _held_sim(plan) is not None:
             _start_scenario(group, plan, args.timeout_s)

@@ -39,7 +39,7 @@ from common.canbus import LoopbackCanBus
 from common.errors import SlipgripError
 from common.messages import Estop, MotorState, SimTruth, decode, encode
 from common.runtime import MSGPACK, query
-from services.launcher.group import ProcessGroup
+from services.launcher.group import RIG_NICE, ProcessGroup
 from services.sim.progress import Progress
 from services.sim.scenario_config import Scenario
 
@@ -185,7 +185,7 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
     stop = threading.Event()
     # access control on, as under slipgrip up: the rig's credentials (made on first use)
     credentials = ensure_credentials(default_credentials_path(keys.DEFAULT_RIG)).path
-    with ProcessGroup(log_dir=log_dir, credentials=credentials) as group:
+    with ProcessGroup(log_dir=log_dir, credentials=credentials, nice=RIG_NICE) as group:
         group.start_router()
         force_bus, motor_bus = LoopbackCanBus().start(), LoopbackCanBus().start()
         group.start("sim", "services.sim", [
@@ -194,7 +194,8 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
             "--motor-can-interface", motor_bus.interface, "--motor-can-channel", motor_bus.channel,
         ])
         # a re-run replaces its own output (the default would write <name>.1.mcap)
-        group.start("recorder", "services.recorder", ["-o", str(out_mcap), "--if-exists", "overwrite"])
+        group.start("recorder", "services.recorder", ["-o", str(out_mcap), "--if-exists", "overwrite"],
+                    background=True)
         session = group.session
         subs = [
             session.declare_subscriber(keys.full_key(group.rig, keys.SIM_TRUTH), watch.on_truth),

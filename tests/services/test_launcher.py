@@ -10,12 +10,14 @@ from __future__ import annotations
 import os
 import re
 import signal
+import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from common.messages import Status, decode
 from common.runtime import enable_stack_dumps
@@ -54,8 +56,8 @@ def test_group_starts_services_waits_for_tokens_and_stops_them_cleanly(
         statuses: list[Status] = []
         got = threading.Event()
 
-        def on_status(sample: object) -> None:
-            statuses.append(decode(sample.payload.to_bytes(), Status))  # type: ignore[attr-defined]
+        def on_status(sample: zenoh.Sample) -> None:
+            statuses.append(decode(sample.payload.to_bytes(), Status))
             got.set()
 
         sub = group.session.declare_subscriber(f"slipgrip/{rig_name}/estimator/status", on_status)
@@ -269,8 +271,8 @@ def test_variables_are_substituted_like_compose(tmp_path: Path) -> None:
     )
     data = load_compose(path, {"OUT": "f.mcap", "EMPTY": "", "NAME": "n"})
     assert data["services"] == {"a": {"command": "python -m m --rig rig0 -o f.mcap --x  $HOME n"}}
-    data = load_compose(path, {"RIG": "r7"})
-    assert "--rig r7 -o  --x keep" in data["services"]["a"]["command"]  # type: ignore[index]
+    services = load_compose(path, {"RIG": "r7"})["services"]
+    assert isinstance(services, dict) and "--rig r7 -o  --x keep" in services["a"]["command"]
 
 
 # ---------------------------------------------------------------- compose.yaml -> a plan
@@ -573,6 +575,74 @@ def test_up_restarts_a_killed_service_under_on_failure_and_not_under_no(
     assert "--- restarted by slipgrip up" in (tmp_path / "logs" / "estimator.log").read_text()
 
 
+def _thread_niceness(pid: int) -> dict[int, int]:
+    """The niceness of each thread of ``pid`` (field 19 of /proc/PID/task/TID/stat)."""
+    out = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        out[int(task.name)] = int(fields[16])  # field 19 counted from pid; fields[0] is 3
+    return out
+
+
+def _threads_ready(group: ProcessGroup, name: str) -> bool:
+    return "threads ready" in (group.log_dir / f"{name}.log").read_text()
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="raising a priority needs root (CAP_SYS_NICE) here")
+def test_the_group_runs_its_processes_and_their_threads_at_its_niceness(tmp_path: Path) -> None:
+    with ProcessGroup(log_dir=tmp_path, nice=-7) as group:
+        group.start("rig", SELF_MODULE, ["--threads"], zenoh=False)
+        group.start("quiet", SELF_MODULE, ["--threads"], zenoh=False, background=True)
+        wait_until(lambda: _threads_ready(group, "rig") and _threads_ready(group, "quiet"), 30,
+                   what="both programs' threads")
+        rig = _thread_niceness(group.process("rig").pid)
+        assert len(rig) >= 2 and set(rig.values()) == {-7}, rig  # threads it started too
+        assert set(_thread_niceness(group.process("quiet").pid).values()) == {0}
+        group.process("rig").kill()
+        group.process("rig").wait()
+        group.restart("rig", "test")
+        wait_until(lambda: group.process("rig").poll() is None
+                   and len(_thread_niceness(group.process("rig").pid)) >= 2, 30, what="the restarted one")
+        assert set(_thread_niceness(group.process("rig").pid).values()) == {-7}
+
+
+def test_a_refused_niceness_runs_the_process_at_normal_priority_and_says_so(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+    """Without CAP_SYS_NICE the child's setpriority fails (here made to: the child runs
+    the preexec function with this process's os module, before its exec)."""
+    def refused(*args: object) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "setpriority", refused)
+    with caplog.at_level("WARNING"), ProcessGroup(log_dir=tmp_path, nice=-5) as group:
+        proc = group.start("rig", SELF_MODULE, ["--threads"], zenoh=False)
+        assert os.getpriority(os.PRIO_PROCESS, proc.pid) == 0
+        group.start("rig2", SELF_MODULE, ["--threads"], zenoh=False)
+    warnings = [r.getMessage() for r in caplog.records if "niceness" in r.getMessage()]
+    assert warnings == ["rig runs at niceness 0, not -5: raising a priority needs CAP_SYS_NICE or "
+                        "RLIMIT_NICE (ulimit -e); on a loaded machine its watchdogs may trip "
+                        '(docs/faults.md, "Priority"); --nice 0 silences this']  # once a group
+
+
+def test_up_refuses_a_niceness_out_of_range() -> None:
+    result = subprocess.run([sys.executable, "-m", "services.cli", "up", "--nice", "-21", "--list"],
+                            capture_output=True, text=True, timeout=60,
+                            cwd=Path(__file__).resolve().parents[2])
+    assert result.returncode == 2 and "a niceness is -20..19" in result.stderr
+
+
+def _with_a_thread() -> int:
+    stop = threading.Event()
+    worker = threading.Thread(target=stop.wait, daemon=True)
+    worker.start()
+    print("threads ready", flush=True)
+    try:
+        while True:
+            time.sleep(0.1)
+    except KeyboardInterrupt:
+        return 0
+
+
 def _exit_with(code: int) -> int:
     print(f"exiting with code {code}", flush=True)
     return code
@@ -580,5 +650,7 @@ def _exit_with(code: int) -> int:
 
 if __name__ == "__main__" and "--stubborn" in sys.argv:
     raise SystemExit(_stubborn())
+if __name__ == "__main__" and "--threads" in sys.argv:
+    raise SystemExit(_with_a_thread())
 if __name__ == "__main__" and "--exit" in sys.argv:
     raise SystemExit(_exit_with(int(sys.argv[sys.argv.index("--exit") + 1])))
