@@ -30,13 +30,16 @@ import logging
 import math
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from common import keys
 from common.config import add_rig_args, rig_settings
 from common.errors import ConfigError, MessageError, SlipgripError
 from common.inprocess import InProcessBus
 from common.messages import SlipEstimate, decode, encode
+from common.settings import add_args, from_args, setting
 from services.estimator.service import (
     TIMEOUT_REASONS,
     WAITING_FOR_UNLOADED,
@@ -54,21 +57,29 @@ CSV_FIELDS = (
 )
 
 
+@dataclass(frozen=True)
+class OfflineSettings:
+    """What ``slipgrip estimate`` reads and writes, besides the estimator's settings."""
+
+    csv: str | None = setting(None, "the estimates as CSV too", metavar="FILE.csv")
+    rig: str | None = setting(None, "the rig to read", show="the first one in the file")
+    remap: str = setting(keys.SLIP, "key of the output estimates, relative to the rig",
+                         metavar="KEY")
+    first_frame_seq: int | None = setting(
+        None, "start at this frame", metavar="SEQ",
+        show="the first frame the live estimator answered, if the recording has live "
+             "estimates, so its template is the same; else 0")
+    timeouts: Literal["live", "recorded"] | None = setting(
+        None, "live: a frame times out where the live estimator's did; recorded: by the "
+              "recorder's receive times and --max-wait-ms",
+        show="live if the recording has live estimates, else recorded")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="slipgrip estimate", description=__doc__.splitlines()[0])
     p.add_argument("input", metavar="IN.mcap", help="a recording with camera/frame and force/wrench")
     p.add_argument("-o", "--output", required=True, metavar="OUT.mcap", help="the estimates")
-    p.add_argument("--csv", default=None, metavar="FILE.csv", help="the estimates as CSV too")
-    p.add_argument("--rig", default=None, help="the rig to read (default: the first one in the file)")
-    p.add_argument("--remap", default=keys.SLIP, metavar="KEY",
-                   help="key of the output estimates, relative to the rig (%(default)s)")
-    p.add_argument("--first-frame-seq", type=int, default=None, metavar="SEQ",
-                   help="start at this frame (default: the first frame the live estimator answered, "
-                        "if the recording has live estimates, so its template is the same; else 0)")
-    p.add_argument("--timeouts", choices=("live", "recorded"), default=None,
-                   help="live: a frame times out where the live estimator's did; recorded: by the "
-                        "recorder's receive times and --max-wait-ms (default: live if the recording "
-                        "has live estimates, else recorded)")
+    add_args(p, OfflineSettings)
     p.add_argument("--config", default=None, metavar="rig.toml", help="finger and camera settings")
     add_rig_args(p)
     add_estimator_args(p)
@@ -81,7 +92,8 @@ def run_offline(
     """Estimate over a recording; returns (estimates, recording seconds, wall seconds)."""
     # as fast as it goes: nothing to prewarm between frames
     settings = dataclasses.replace(estimator_settings(args, rig_settings(args)), prewarm_ms=0.0)
-    rig = args.rig
+    offline = from_args(OfflineSettings, args)
+    rig = offline.rig
     # one pass: the inputs (of the first rig that has any, unless --rig says which)
     # and the live estimates, which say where to start and where to re-tare
     recorded: list[tuple[int, str, bytes, int]] = []
@@ -99,11 +111,11 @@ def run_offline(
         elif rest == keys.SLIP and (rig is None or msg_rig == rig):
             with contextlib.suppress(MessageError):
                 live.append(decode(m.payload, SlipEstimate))
-    first_seq = getattr(args, "first_frame_seq", None)
+    first_seq = offline.first_frame_seq
     if first_seq is None:
         first_seq = live[0].frame_seq if live else 0
     retare_at = _retares(live)
-    mode = getattr(args, "timeouts", None) or ("live" if live else "recorded")
+    mode = offline.timeouts or ("live" if live else "recorded")
     if mode == "live" and not live:
         raise ConfigError(f"{input_path}: --timeouts live needs the live estimates ({keys.SLIP}), "
                           "and the recording has none")
@@ -116,7 +128,7 @@ def run_offline(
     assert rig is not None
     estimates: list[SlipEstimate] = []
     wall0 = time.monotonic()
-    out_key = keys.full_key(rig, args.remap)
+    out_key = keys.full_key(rig, offline.remap)
     with InProcessBus(start_ns=inputs[0][0] - 1) as bus:
         bus.add(EstimatorService(settings, timeouts=timeouts), rig=rig)
         probe = bus.runtime("offline-probe", rig=rig)
@@ -144,8 +156,8 @@ def run_offline(
             writer.write(out_key, encode(est), est.stamp_ns, est.stamp_ns, est.seq)
     finally:
         writer.close()
-    if args.csv:
-        _write_csv(Path(args.csv), estimates)
+    if offline.csv:
+        _write_csv(Path(offline.csv), estimates)
     return estimates, duration_s, wall_s
 
 
