@@ -14,9 +14,10 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# mypy's files (common services tests bench) and exclusions are pyproject.toml's [tool.mypy]
 lint: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/mypy common services
+	$(BIN)/mypy
 
 test: lint
 	$(BIN)/python -m pytest -q

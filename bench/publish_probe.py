@@ -32,7 +32,7 @@ def main() -> None:
         if full_key.endswith(suffix):
             noted.append((time.time_ns(), payload))
 
-    runtime.ZenohRuntime._send = probed_send  # type: ignore[method-assign]
+    runtime.ZenohRuntime._send = probed_send  # type: ignore[method-assign]  # the probe wraps the runtime's send on purpose
     sys.argv = [module, *args]
     try:
         runpy.run_module(module, run_name="__main__", alter_sys=True)

@@ -31,23 +31,23 @@ from common import physics
 from common.estimation import estimate_slip
 from common.physics import Finger, offset_of_eccentricity
 from common.render import render_contact
-from common.vision import Template, analyze_contact, eccentricity
+from common.vision import Method, Template, analyze_contact, eccentricity
 
 NOISE_SIGMA = 2.0
 TEMPLATE_FRAMES = 10
 TRIALS = 40
-METHODS = ("binary", "subpixel")
+METHODS: tuple[Method, ...] = ("binary", "subpixel")
 SEED = 20261213
 
 
 def _neutral_template(
-    radius_px: float, dot: tuple[float, float], method: str, rng: np.random.Generator
+    radius_px: float, dot: tuple[float, float], method: Method, rng: np.random.Generator
 ) -> Template:
     frames = [
         render_contact(radius_px=radius_px, dot_px=dot, noise_sigma=NOISE_SIGMA, rng=rng)
         for _ in range(TEMPLATE_FRAMES)
     ]
-    return Template.from_frames(frames, method=method)  # type: ignore[arg-type]
+    return Template.from_frames(frames, method=method)
 
 
 def _offset_image(
@@ -80,7 +80,7 @@ def displacement_table() -> dict[str, dict[float, list[float]]]:
             delta = ratio * a
             img = _offset_image(a, dot, delta, rng)
             for m in METHODS:
-                meas = analyze_contact(img, method=m)  # type: ignore[arg-type]
+                meas = analyze_contact(img, method=m)
                 ex, ey = eccentricity(meas, templates[m].measurement)
                 r = meas.contact_radius_px
                 d_hat = r * math.hypot(offset_of_eccentricity(ex), offset_of_eccentricity(ey))
@@ -126,7 +126,7 @@ def phi_table(scale: Scale) -> dict[tuple[str, float, float], tuple[list[float],
                 delta_px = physics.displacement_m(phi, mu, f_g, FINGER) * scale.pixels_per_m
                 img = _offset_image(a_px, dot, delta_px, rng)
                 for m in METHODS:
-                    meas = analyze_contact(img, method=m)  # type: ignore[arg-type]
+                    meas = analyze_contact(img, method=m)
                     ex, ey = templates[m].eccentricity(meas)
                     res = estimate_slip(
                         ex, ey, meas.contact_radius_px / scale.pixels_per_m, f_l, FINGER

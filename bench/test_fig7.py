@@ -27,13 +27,14 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from common.physics import offset_of_eccentricity
 from common.render import render_contact
-from common.vision import analyze_contact, eccentricity
+from common.vision import Method, analyze_contact, eccentricity
 
 RATIO = 0.67
 A_M = list(range(20, 81, 5))
@@ -63,15 +64,15 @@ def sweep(a_m: float, rng: np.random.Generator) -> dict[str, float]:
     slopes = []
     for _ in range(PHASES):
         dot = (SIZE / 2 + rng.uniform(-0.5, 0.5), SIZE / 2 - 40 + rng.uniform(-0.5, 0.5))
-        kw = {
+        kw: dict[str, Any] = {
             "width": SIZE,
             "height": SIZE,
             "radius_px": a_m,
             "dot_px": dot,
             "dot_radius_px": DOT_RADIUS_PX,
         }
-        clean0 = render_contact(**kw)  # type: ignore[arg-type]
-        noisy0 = render_contact(noise_sigma=NOISE_SIGMA, rng=rng, **kw)  # type: ignore[arg-type]
+        clean0 = render_contact(**kw)
+        noisy0 = render_contact(noise_sigma=NOISE_SIGMA, rng=rng, **kw)
         templates = {
             "binary": analyze_contact(clean0, method="binary"),
             "subpixel": analyze_contact(clean0, method="subpixel"),
@@ -81,20 +82,21 @@ def sweep(a_m: float, rng: np.random.Generator) -> dict[str, float]:
         phase: dict[str, list[float]] = {k: [] for k in errs}
         sy = []
         for delta in deltas:
-            clean = render_contact(offset_px=(0.0, float(delta)), **kw)  # type: ignore[arg-type]
+            clean = render_contact(offset_px=(0.0, float(delta)), **kw)
             noisy = render_contact(
                 offset_px=(0.0, float(delta)),
                 noise_sigma=NOISE_SIGMA,
                 rng=rng,
-                **kw,  # type: ignore[arg-type]
+                **kw,
             )
-            for key, img, method in (
+            cases: tuple[tuple[str, np.ndarray, Method], ...] = (
                 ("binary", clean, "binary"),
                 ("subpixel", clean, "subpixel"),
                 ("binary_noisy", noisy, "binary"),
                 ("subpixel_noisy", noisy, "subpixel"),
-            ):
-                m = analyze_contact(img, method=method)  # type: ignore[arg-type]
+            )
+            for key, img, method in cases:
+                m = analyze_contact(img, method=method)
                 _, ey = eccentricity(m, templates[key])
                 phase[key].append(m.contact_radius_px * offset_of_eccentricity(ey) - delta)
                 if key == "binary":

@@ -48,7 +48,7 @@ from bench.pacing import paced
 from bench.proc_cpu import CpuSampler
 from bench.processes import start_router
 from common.transport import free_loopback_port, zenoh_config
-from tests.conftest import ProcessManager, wait_until
+from tests.conftest import ProcessManager, has_subscribers, wait_until
 
 SIZES = ((320, 240), (640, 480), (1280, 960))
 MODES = ("tcp", "default", "shm")
@@ -78,7 +78,7 @@ def publish(args: argparse.Namespace) -> None:
     with zenoh.open(config_for(args.mode, connect=args.connect)) as session:
         pub = session.declare_publisher(args.key)
         deadline = time.monotonic() + 10.0
-        while not pub.matching_status.matching and time.monotonic() < deadline:
+        while not has_subscribers(pub) and time.monotonic() < deadline:
             time.sleep(0.01)
         provider = zenoh.shm.ShmProvider.default_backend(POOL_FRAMES * size) if args.mode == "shm" else None
         policy = zenoh.shm.BlockOn(zenoh.shm.GarbageCollect())

@@ -35,6 +35,7 @@ import sys
 import time
 import uuid
 from pathlib import Path
+from typing import TypedDict
 
 import cv2
 import numpy as np
@@ -50,7 +51,7 @@ from common.physics import contact_radius_m, displacement_m
 from common.render import render_contact
 from common.transport import add_common_args, free_loopback_port, zenoh_config_from_args
 from common.vision import Template, analyze_contact
-from tests.conftest import ProcessManager, loopback_config, wait_until
+from tests.conftest import ProcessManager, has_subscribers, loopback_config, wait_until
 from tests.services.pipeline import case
 
 SCALES = (1, 2, 4)  # 320x240, 640x480, 1280x960
@@ -83,7 +84,7 @@ def publish_frames(args: argparse.Namespace) -> None:
     with zenoh.open(zenoh_config_from_args(args)) as session:
         pub = session.declare_publisher(keys.full_key(args.rig, keys.FRAME), encoding="application/msgpack")
         deadline = time.monotonic() + 10.0
-        while not pub.matching_status.matching and time.monotonic() < deadline:
+        while not has_subscribers(pub) and time.monotonic() < deadline:
             time.sleep(0.01)
         seq = 0
         for image in neutral + [loaded] * int(case.FPS):  # the template, then a second at 30 fps
@@ -143,8 +144,40 @@ def analysis_ms(scale: int, frames: int = ANALYSIS_FRAMES) -> tuple[float, float
     return float(np.median(arr)), float(np.percentile(arr, 99)), float(np.median(cpu)) / 1e6
 
 
+class Step(TypedDict):
+    """One rate step of the estimator process."""
+
+    rate_hz: float
+    sent: int
+    answered: int
+    estimate_p50_ms: float
+    estimate_p90_ms: float
+    kept: bool
+    estimator_cpu_cores: float
+    estimator_cpu_per_frame_ms: float
+
+
+class Steps(TypedDict):
+    """The estimator process through the steps of the rates, at one size."""
+
+    steps: list[Step]
+    highest_kept_hz: float | None
+    marginal_cpu_per_frame_ms: float
+
+
+class Size(Steps):
+    """One image size: the analysis alone, and the estimator process's steps."""
+
+    width: int
+    height: int
+    pixels: int
+    analysis_median_ms: float
+    analysis_p99_ms: float
+    analysis_cpu_median_ms: float
+
+
 def estimator_steps(manager: ProcessManager, tmp: Path, scale: int, rates: tuple[float, ...] = RATES_HZ,
-                    step_s: float = STEP_S) -> dict[str, object]:
+                    step_s: float = STEP_S) -> Steps:
     """The estimator process at ``scale`` through the steps of ``rates``: per step the
     frames sent and answered, the estimate latency, kept or not; the estimator's CPU
     per frame at the first step's rate."""
@@ -185,33 +218,33 @@ def estimator_steps(manager: ProcessManager, tmp: Path, scale: int, rates: tuple
     for recv_ns, payload in estimates:
         e = decode(payload, SlipEstimate)
         answered[e.frame_seq] = (e.stamp_ns, recv_ns)
-    rows = []
+    rows: list[Step] = []
     for rate_s, first_s, last_s in steps:
         rate, first, last = float(rate_s), int(first_s), int(last_s)
         got = [answered[s] for s in range(first, last + 1) if s in answered]
         lat_ms = np.array([r - st for st, r in got], dtype=np.float64) / 1e6
         p90 = float(np.percentile(lat_ms, 90)) if len(lat_ms) else float("nan")
-        row: dict[str, object] = {
+        row: Step = {
             "rate_hz": rate, "sent": last - first + 1, "answered": len(got),
             "estimate_p50_ms": float(np.percentile(lat_ms, 50)) if len(lat_ms) else float("nan"),
             "estimate_p90_ms": p90,
             "kept": len(got) == last - first + 1 and p90 < KEPT_LATENCY_MS,
+            "estimator_cpu_cores": float("nan"),
+            "estimator_cpu_per_frame_ms": float("nan"),
         }
-        row["estimator_cpu_cores"] = float("nan")
-        row["estimator_cpu_per_frame_ms"] = float("nan")
         if got:
             with contextlib.suppress(ValueError):  # a step too short for two samples
                 wall_s, cpu = sampler.between(got[0][0], got[-1][0])
                 row["estimator_cpu_cores"] = sum(cpu.values()) / wall_s
                 row["estimator_cpu_per_frame_ms"] = 1e3 * sum(cpu.values()) / (wall_s * rate)
         rows.append(row)
-    kept = [float(r["rate_hz"]) for r in rows if r["kept"]]  # type: ignore[arg-type]
+    kept = [r["rate_hz"] for r in rows if r["kept"]]
     # the CPU one more frame costs, from the first two steps: what the wrench's 500 Hz and
     # the status timer cost whatever the frame rate cancels out
     marginal = float("nan")
     if len(rows) > 1:
-        c0, c1 = float(rows[0]["estimator_cpu_cores"]), float(rows[1]["estimator_cpu_cores"])  # type: ignore[arg-type]
-        marginal = 1e3 * (c1 - c0) / (float(rows[1]["rate_hz"]) - float(rows[0]["rate_hz"]))  # type: ignore[arg-type]
+        c0, c1 = rows[0]["estimator_cpu_cores"], rows[1]["estimator_cpu_cores"]
+        marginal = 1e3 * (c1 - c0) / (rows[1]["rate_hz"] - rows[0]["rate_hz"])
     return {"steps": rows, "highest_kept_hz": max(kept) if kept else None, "marginal_cpu_per_frame_ms": marginal}
 
 
@@ -223,7 +256,7 @@ def _exponent(a: float, b: float, pixels_a: int, pixels_b: int) -> float:
 @pytest.mark.timeout(900)
 def test_estimator_growth_with_pixels(tmp_path: Path) -> None:
     manager = ProcessManager(tmp_path)
-    sizes = []
+    sizes: list[Size] = []
     try:
         for scale in SCALES:
             med, p99, cpu_med = analysis_ms(scale)
@@ -256,14 +289,14 @@ def test_estimator_growth_with_pixels(tmp_path: Path) -> None:
         steps_a, steps_b = a["steps"], b["steps"]
         assert isinstance(steps_a, list) and isinstance(steps_b, list)
         growth[label] = {
-            "analysis_exponent": _exponent(a["analysis_median_ms"], b["analysis_median_ms"], a["pixels"], b["pixels"]),  # type: ignore[arg-type]
-            "analysis_cpu_exponent": _exponent(a["analysis_cpu_median_ms"], b["analysis_cpu_median_ms"],  # type: ignore[arg-type]
-                                               a["pixels"], b["pixels"]),  # type: ignore[arg-type]
+            "analysis_exponent": _exponent(a["analysis_median_ms"], b["analysis_median_ms"], a["pixels"], b["pixels"]),
+            "analysis_cpu_exponent": _exponent(a["analysis_cpu_median_ms"], b["analysis_cpu_median_ms"],
+                                               a["pixels"], b["pixels"]),
             "cpu_exponent": _exponent(steps_a[0].get("estimator_cpu_per_frame_ms", float("nan")),
                                       steps_b[0].get("estimator_cpu_per_frame_ms", float("nan")),
-                                      a["pixels"], b["pixels"]),  # type: ignore[arg-type]
-            "marginal_cpu_exponent": _exponent(a["marginal_cpu_per_frame_ms"], b["marginal_cpu_per_frame_ms"],  # type: ignore[arg-type]
-                                               a["pixels"], b["pixels"]),  # type: ignore[arg-type]
+                                      a["pixels"], b["pixels"]),
+            "marginal_cpu_exponent": _exponent(a["marginal_cpu_per_frame_ms"], b["marginal_cpu_per_frame_ms"],
+                                               a["pixels"], b["pixels"]),
         }
         g = growth[label]
         print(f"  {label}: cost ~ pixels^k, analysis k = {g['analysis_exponent']:.2f} (CPU time "

@@ -64,6 +64,7 @@ import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 import pytest
@@ -86,7 +87,13 @@ from common.tuning import (
     tuned,
     tuning_settings,
 )
-from tests.conftest import ProcessManager, find_free_port, loopback_config, wait_until
+from tests.conftest import (
+    ProcessManager,
+    find_free_port,
+    has_subscribers,
+    loopback_config,
+    wait_until,
+)
 from tests.services.pipeline import case
 
 FRAME_BYTES = 320 * 240
@@ -120,7 +127,7 @@ SOURCE_FLAGS = {"default": [], "tuned": ["--rt-priority", "10", *OTHER_PIN]}
 def _wait_matched(pub: zenoh.Publisher, timeout_s: float = 10.0) -> None:
     """Wait until a subscriber is known to match ``pub`` (so no first message is lost)."""
     deadline = time.monotonic() + timeout_s
-    while not pub.matching_status.matching and time.monotonic() < deadline:
+    while not has_subscribers(pub) and time.monotonic() < deadline:
         time.sleep(0.01)
 
 
@@ -249,8 +256,8 @@ def _latencies(slips: list[tuple[int, bytes]], commands_raw: list[tuple[int, byt
     received = [recv - cause for recv, cause in commands if slip_stamps.get(cause, -1) >= WARMUP_FRAMES]
     published = []
     for line in published_lines:
-        t_ns, payload = line.split()
-        cause = decode(bytes.fromhex(payload), CurrentCommand).cause_stamp_ns
+        t_ns, hex_payload = line.split()
+        cause = decode(bytes.fromhex(hex_payload), CurrentCommand).cause_stamp_ns
         if slip_stamps.get(cause, -1) >= WARMUP_FRAMES:
             published.append(int(t_ns) - cause)
     return _Run(received, published, slip_latency, sent)
@@ -345,7 +352,22 @@ def _dora(manager: ProcessManager, fps: float, wrench_hz: float, tmp: Path) -> _
     return run
 
 
-def _figures(run: _Run, fps: float) -> dict[str, object]:
+class _Figures(TypedDict):
+    """One chain's figures at one rate, as results.json keeps them."""
+
+    n: int
+    published_p50_ms: float
+    published_p99_ms: float
+    received_p50_ms: float
+    received_p99_ms: float
+    estimate_p50_ms: float
+    estimate_p99_ms: float
+    cpu_per_frame_ms: float
+    cpu_window_s: float
+    cpu_cores_by_process: dict[str, float]
+
+
+def _figures(run: _Run, fps: float) -> _Figures:
     u50, u99 = _p50_p99_ms(run.published)
     r50, r99 = _p50_p99_ms(run.received)
     e50, e99 = _p50_p99_ms(run.estimates)

@@ -28,7 +28,7 @@ from pathlib import Path
 import pytest
 
 from common.transport import free_loopback_port
-from tests.conftest import wait_until
+from tests.conftest import has_subscribers, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -95,7 +95,7 @@ def publish_load(port: int, seconds: float, congestion: str = "block") -> dict[s
             for key in RATES_HZ
         }
         deadline = time.monotonic() + 30
-        while not all(p.matching_status.matching for p in pubs.values()):
+        while not all(has_subscribers(p) for p in pubs.values()):
             if time.monotonic() > deadline:
                 raise SystemExit("no recorder subscribed within 30 s")
             time.sleep(0.01)
@@ -111,6 +111,7 @@ def publish_load(port: int, seconds: float, congestion: str = "block") -> dict[s
                 while due[key] <= now:
                     seq = counts[key]
                     stamp = time.time_ns()
+                    msg: m.Message
                     if key == FRAME:
                         msg = m.Frame.from_image(images[seq % len(images)], stamp, seq=seq)
                     elif key == WRENCH:

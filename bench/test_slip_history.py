@@ -17,6 +17,7 @@ from __future__ import annotations
 import bisect
 import math
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 import pytest
@@ -32,7 +33,21 @@ pytestmark = [pytest.mark.bench, pytest.mark.timeout(3600)]
 METHODS = ("history", "inversion")
 
 
-def _run(tmp: Path, name: str, **overrides: object) -> dict[str, object]:
+class _Figures(TypedDict):
+    """One run's figures: the estimate's error against the truth, the grip against the ideal."""
+
+    rms: float
+    worst: float
+    valid: int
+    frames: int
+    gross: int
+    max_phi: float
+    grip_ratio: tuple[float, float]
+    errors: np.ndarray
+    true: np.ndarray
+
+
+def _run(tmp: Path, name: str, **overrides: object) -> _Figures:
     import argparse
 
     p = argparse.ArgumentParser()
@@ -73,8 +88,8 @@ def _run(tmp: Path, name: str, **overrides: object) -> dict[str, object]:
     }
 
 
-def _row(label: str, r: dict[str, object]) -> str:
-    lo, hi = r["grip_ratio"]  # type: ignore[misc]
+def _row(label: str, r: _Figures) -> str:
+    lo, hi = r["grip_ratio"]
     return (f"| {label} | {r['rms']:.4f} | {r['worst']:.3f} | {r['valid']}/{r['frames']} | {r['gross']} | "
             f"{r['max_phi']:.3f} | {lo:.2f}-{hi:.2f} |")
 
@@ -118,8 +133,8 @@ def test_error_by_band_on_the_ramp(tmp_path: Path) -> None:
         cells = []
         for m in METHODS:
             r = runs[m]
-            band = (r["true"] >= lo) & (r["true"] < lo + 0.1)  # type: ignore[operator]
-            e = r["errors"][band]  # type: ignore[index]
+            band = (r["true"] >= lo) & (r["true"] < lo + 0.1)
+            e = r["errors"][band]
             cells.append(f"{np.sqrt(np.mean(e**2)):.4f} ({len(e)})" if len(e) else "- (0)")
         lines.append(f"| {lo:.1f}-{lo + 0.1:.1f} | " + " | ".join(cells) + " |")
     print("\nopen-loop ramp (8 N, mu 0.5, 0 -> 3.8 N): estimation error by band of true phi\n"

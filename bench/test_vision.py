@@ -22,7 +22,7 @@ from common.estimation import estimate_slip
 from common.physics import Finger
 from common.render import render_contact
 from common.tuning import CPU_DMA_LATENCY, CpuLatencyRequest, cpu_latency_request_allowed
-from common.vision import Template, analyze_contact
+from common.vision import Method, Template, analyze_contact
 
 FRAMES = 1500
 WARMUP = 50
@@ -54,7 +54,7 @@ def _pool(width: int, height: int, radius_px: float) -> list[np.ndarray]:
 @pytest.mark.bench
 @pytest.mark.parametrize("size", SIZES, ids=[f"{w}x{h}" for w, h, _ in SIZES])
 @pytest.mark.parametrize("method", ["binary", "subpixel"])
-def test_analysis_speed(size: tuple[int, int, float], method: str) -> None:
+def test_analysis_speed(size: tuple[int, int, float], method: Method) -> None:
     width, height, radius_px = size
     frames = _pool(width, height, radius_px)
     tmpl = Template.from_frames(
@@ -62,7 +62,7 @@ def test_analysis_speed(size: tuple[int, int, float], method: str) -> None:
             render_contact(width, height, radius_px=radius_px, noise_sigma=2.0, rng=s)
             for s in range(10)
         ],
-        method=method,  # type: ignore[arg-type]
+        method=method,
     )
     total, analysis = [], []
     valid = 0
@@ -72,7 +72,7 @@ def test_analysis_speed(size: tuple[int, int, float], method: str) -> None:
         for i in range(FRAMES + WARMUP):
             img = frames[i % POOL]
             t0 = time.perf_counter_ns()
-            m = analyze_contact(img, method=method)  # type: ignore[arg-type]
+            m = analyze_contact(img, method=method)
             t1 = time.perf_counter_ns()
             ex, ey = tmpl.eccentricity(m)
             res = estimate_slip(ex, ey, m.contact_radius_px / PIXELS_PER_M, 1.0, FINGER)
@@ -99,7 +99,7 @@ IDLE_S = 1 / 30  # a 30 fps camera's frame period
 IDLE_FRAMES = 200
 
 
-def _after_idle_ms(frames: list[np.ndarray], method: str, latency_us: int | None) -> np.ndarray:
+def _after_idle_ms(frames: list[np.ndarray], method: Method, latency_us: int | None) -> np.ndarray:
     """Analysis + estimation of one frame after IDLE_S of sleep, as a service sees it
     at 30 fps; with ``latency_us`` a CPU latency request is held meanwhile."""
     out = []
@@ -109,7 +109,7 @@ def _after_idle_ms(frames: list[np.ndarray], method: str, latency_us: int | None
         for i in range(IDLE_FRAMES + 10):
             time.sleep(IDLE_S)
             t0 = time.perf_counter_ns()
-            m = analyze_contact(frames[i % POOL], method=method)  # type: ignore[arg-type]
+            m = analyze_contact(frames[i % POOL], method=method)
             estimate_slip(0.0, 0.0, m.contact_radius_px / PIXELS_PER_M, 1.0, FINGER)
             out.append(time.perf_counter_ns() - t0)
     return np.asarray(out[10:]) / 1e6
@@ -122,11 +122,12 @@ def test_analysis_after_idle_with_and_without_a_cpu_latency_request() -> None:
     figures behind common.tuning's --cpu-dma-latency-us."""
     frames = _pool(320, 240, 45.0)
     print()
-    for method in ("subpixel", "binary"):
+    methods: tuple[Method, ...] = ("subpixel", "binary")
+    for method in methods:
         hot = []
         for i in range(IDLE_FRAMES):
             t0 = time.perf_counter_ns()
-            analyze_contact(frames[i % POOL], method=method)  # type: ignore[arg-type]
+            analyze_contact(frames[i % POOL], method=method)
             hot.append(time.perf_counter_ns() - t0)
         idle = _after_idle_ms(frames, method, None)
         held = _after_idle_ms(frames, method, 0)

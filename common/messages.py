@@ -528,7 +528,7 @@ def encode(msg: Message) -> bytes:
     return typing.cast(bytes, msgpack.packb({"v": SCHEMA_VERSION, **checked}, use_bin_type=True))
 
 
-def decode(payload: bytes, cls: type[M]) -> M:
+def decode(payload: bytes | bytearray | memoryview, cls: type[M]) -> M:
     """The message of type ``cls`` in ``payload`` (msgpack bytes from ``encode``).
 
     Raises MessageError (``.reason`` a short text, e.g. "Wrench: missing field 'force_n'")

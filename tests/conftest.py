@@ -3,7 +3,7 @@
 Everything a fixture starts, it stops. A process a test leaves running fails that
 test (after being killed); zenoh sessions opened through ``open_session`` are closed
 at teardown. Helpers importable by tests: ``find_free_port``, ``wait_until``,
-``loopback_config``, ``ServiceProcess``.
+``has_subscribers``, ``loopback_config``, ``ServiceProcess``.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import TypeVar
+from typing import Literal, TypeVar
 
 import pytest
 import zenoh
@@ -33,11 +33,16 @@ T = TypeVar("T")
 
 
 def wait_until(
-    condition: Callable[[], T], timeout_s: float = 5.0, interval_s: float = 0.01, what: str = ""
+    condition: Callable[[], T | Literal[False, "", 0] | None],
+    timeout_s: float = 5.0,
+    interval_s: float = 0.01,
+    what: str = "",
 ) -> T:
     """Poll ``condition()`` until it returns something truthy, and return that.
 
-    Raises AssertionError after ``timeout_s`` naming ``what`` (or the condition)."""
+    Raises AssertionError after ``timeout_s`` naming ``what`` (or the condition). The
+    value returned is never the condition's None, False, "" or 0, and its type says so:
+    ``wait_until(lambda: peer.last_state())`` is a MotorState, not a MotorState | None."""
     deadline = time.monotonic() + timeout_s
     while True:
         value = condition()
@@ -47,6 +52,11 @@ def wait_until(
             name = what or getattr(condition, "__name__", repr(condition))
             raise AssertionError(f"timed out after {timeout_s} s waiting for {name}")
         time.sleep(interval_s)
+
+
+def has_subscribers(publisher: zenoh.Publisher) -> bool:
+    """Whether some subscriber matches ``publisher`` (so a first message is not lost)."""
+    return bool(publisher.matching_status.matching)  # type: ignore[attr-defined]  # zenoh 1.x's stub says bool; the property returns a MatchingStatus
 
 
 def loopback_config(

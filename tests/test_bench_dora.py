@@ -43,4 +43,4 @@ def test_a_short_dora_chain_answers_every_frame(tmp_path: Path, monkeypatch: pyt
     assert run.cpu_s and {"dora-estimator", "dora-controller", "dora-camera", "dora-wrench"} <= set(run.cpu_s)
     assert math.isfinite(run.cpu_per_frame_ms(30.0)) and run.cpu_per_frame_ms(30.0) > 0
     figures = bench._figures(run, 30.0)
-    assert figures["n"] == len(run.published) and figures["published_p50_ms"] <= figures["published_p99_ms"]  # type: ignore[operator]
+    assert figures["n"] == len(run.published) and figures["published_p50_ms"] <= figures["published_p99_ms"]

@@ -100,7 +100,7 @@ def _function_imports(body: list[ast.stmt], in_function: bool = False) -> list[a
                 if isinstance(block, list):
                     found += _function_imports([b for b in block if isinstance(b, ast.stmt)], in_function)
                     for sub in block:  # except handlers and match cases hold statements
-                        if isinstance(sub, ast.excepthandler | ast.match_case):
+                        if isinstance(sub, ast.ExceptHandler | ast.match_case):
                             found += _function_imports(sub.body, in_function)
     return found
 

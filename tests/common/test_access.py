@@ -181,7 +181,11 @@ def test_only_the_controller_puts_current_and_only_the_operator_estops_and_reset
         with rig.session("controller", endpoint) as controller:
             controller.put(cmd_key, BAD_PAYLOAD)
             base += 1
-            wait_until(lambda n=base: rig.rejected_now() >= n, 15.0, what=f"the controller's put via {endpoint} counted")
+
+            def counted(n: int = base) -> bool:  # a def: mypy infers no lambda with a default
+                return rig.rejected_now() >= n
+
+            wait_until(counted, 15.0, what=f"the controller's put via {endpoint} counted")
 
     # through the router: a watcher sees the sender's marker and nothing forbidden before it
     # (the devices' keys too: only the device's own service may put them)
@@ -199,7 +203,11 @@ def test_only_the_controller_puts_current_and_only_the_operator_estops_and_reset
                     for _ in range(5):
                         s.put(key, BAD_PAYLOAD)
                 s.put(marker, BAD_PAYLOAD)
-                wait_until(lambda m=marker: m in seen, 10.0, what=f"{user}'s marker at the watcher")
+
+                def marked(m: str = marker) -> bool:  # a def: mypy infers no lambda with a default
+                    return m in seen
+
+                wait_until(marked, 10.0, what=f"{user}'s marker at the watcher")
                 before = seen[: seen.index(marker)]
                 assert not [k for k in before if k in forbidden or "*" in k], (user, before)
                 seen.clear()

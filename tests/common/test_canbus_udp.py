@@ -17,6 +17,7 @@ from common.canbus import (
     CanSettings,
     LoopbackCanBus,
     LoopbackUdpBus,
+    _LoopbackMulticast,
     open_bus,
     parse_loopback_channel,
 )
@@ -82,6 +83,7 @@ def test_sockets_stay_on_the_loopback_interface() -> None:
     with LoopbackCanBus() as bus, open_bus(bus.settings) as can_bus:
         assert isinstance(can_bus, LoopbackUdpBus)
         multicast = can_bus._multicast
+        assert isinstance(multicast, _LoopbackMulticast)
         send, recv = multicast._send_socket, multicast._socket
         assert send.getsockname()[0] == "127.0.0.1"
         assert send.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL) == 0
@@ -119,6 +121,7 @@ def test_own_frames_are_dropped_in_the_kernel() -> None:
         a.send(can.Message(arbitration_id=0x1, data=b"\x01", is_extended_id=False))
         got = a.recv(5.0)
         assert got is not None and got.arbitration_id == 0x2  # b's frame, queued first
+        assert isinstance(a, LoopbackUdpBus)
         raw = a._multicast._socket
         raw.setblocking(False)
         with pytest.raises(BlockingIOError):

@@ -4,6 +4,7 @@ import pytest
 
 from common.control import (
     ControlSettings,
+    LawName,
     friction_estimate,
     grip_step,
     limit_grip_force,
@@ -77,7 +78,7 @@ def test_friction_estimator_weights_by_conditioning():
     f = FrictionEstimator(beta=0.1, prior=0.3, prior_phi=0.1)
     assert f.mu_hat == pytest.approx(0.3) and f.measurements == 0
     f.update(1.0, phi=0.02)  # ill-conditioned: barely moves the estimate
-    assert f.mu_hat < 0.32
+    assert f.mu_hat is not None and f.mu_hat < 0.32
     for _ in range(60):
         f.update(0.5, phi=0.2)
     assert f.mu_hat == pytest.approx(0.5, rel=0.01)
@@ -101,7 +102,7 @@ def test_own_grip_guard_bounds_a_phi_that_rose_with_the_grip() -> None:
 
 
 @pytest.mark.parametrize("law", ["paper", "normalized", "feedforward"])
-def test_a_controller_does_not_grip_harder_because_it_gripped_harder(law: str) -> None:
+def test_a_controller_does_not_grip_harder_because_it_gripped_harder(law: LawName) -> None:
     """A contact with memory (MDR) at a constant load, read by the per-frame inversion,
     which takes the displacement a grip increase leaves behind for approaching slip.
     The grip must settle at f_l / (mu phi_d), not run away."""

@@ -83,7 +83,7 @@ def test_linear_and_exact_eccentricity_models():
     ex, ey = eccentricity_of_offset(0.12), eccentricity_of_offset(-0.2)
     assert displacement_from_eccentricity(ex, ey, a) == pytest.approx(a * math.hypot(0.12, 0.2))
     with pytest.raises(ValueError):
-        displacement_from_eccentricity(0.1, 0.1, a, "cubic")
+        displacement_from_eccentricity(0.1, 0.1, a, "cubic")  # type: ignore[arg-type]  # an unknown model on purpose
 
 
 def test_estimate_slip_end_to_end_with_true_constants():
@@ -110,7 +110,7 @@ def test_estimate_slip_end_to_end_with_true_constants():
         ((0.1, 0.0, 0.0, 0.5), "no_contact"),
     ],
 )
-def test_invalid_estimates_carry_a_reason(args, reason):
+def test_invalid_estimates_carry_a_reason(args: tuple[float, float, float, float], reason: str) -> None:
     r = estimate_slip(*args, PAPER)
     assert not r.valid
     assert r.reason == reason

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+from typing import Any, TypeVar
 
 import msgpack
 import numpy as np
@@ -59,19 +59,23 @@ def samples() -> list[Message]:
     ]
 
 
+M = TypeVar("M", bound=Message)
+
+
 def wire(msg: Message) -> dict[str, Any]:
     """The decoded msgpack map of a message."""
     out: dict[str, Any] = msgpack.unpackb(encode(msg), raw=False)
     return out
 
 
-def packed(d: dict[str, Any]) -> bytes:
-    out: bytes = msgpack.packb(d, use_bin_type=True)
+def packed(obj: Any) -> bytes:
+    """msgpack bytes of any value (a map, or what a reader must refuse)."""
+    out: bytes = msgpack.packb(obj, use_bin_type=True)
     return out
 
 
-def sample_of(cls: type[Message]) -> Message:
-    return next(m for m in samples() if type(m) is cls)
+def sample_of(cls: type[M]) -> M:
+    return next(m for m in samples() if isinstance(m, cls))  # no message type subclasses another
 
 
 def test_every_message_type_has_a_sample() -> None:
@@ -129,10 +133,10 @@ def test_invalid_slip_estimate_may_carry_nan() -> None:
 
 def test_encode_accepts_numpy_values() -> None:
     w = Wrench(
-        force_n=np.array([1.0, 2.0, 3.0], dtype=np.float32),  # type: ignore[arg-type]
-        torque_nm=(np.float64(0.5), 0, 0),  # type: ignore[arg-type]
-        status=np.int64(3),  # type: ignore[arg-type]
-        valid=np.bool_(True),  # type: ignore[arg-type]
+        force_n=np.array([1.0, 2.0, 3.0], dtype=np.float32),  # type: ignore[arg-type]  # numpy on purpose: encode converts it
+        torque_nm=(np.float64(0.5), 0, 0),
+        status=np.int64(3),  # type: ignore[arg-type]  # numpy on purpose: encode converts it
+        valid=np.bool_(True),  # type: ignore[arg-type]  # numpy on purpose: encode converts it
     )
     back = decode(encode(w), Wrench)
     assert back.force_n == (1.0, 2.0, 3.0) and back.status == 3 and back.valid is True
@@ -168,7 +172,7 @@ REJECTIONS: list[tuple[str, type[Message], bytes, str]] = [
     ("not msgpack", Wrench, b"\xc1", "not msgpack"),
     ("truncated", Wrench, encode(sample_of(Wrench))[:-3], "not msgpack"),
     ("trailing bytes", Wrench, encode(sample_of(Wrench)) + b"\x00", "not msgpack"),
-    ("not a map", Wrench, packed([1, 2, 3]), "not a map"),  # type: ignore[arg-type]
+    ("not a map", Wrench, packed([1, 2, 3]), "not a map"),
     ("empty", Wrench, b"", "not msgpack"),
     ("missing v", Wrench, _mutate(Wrench, v=_DELETE), "missing field 'v'"),
     ("wrong version", Wrench, _mutate(Wrench, v=2), "schema version 2"),
@@ -215,7 +219,7 @@ def test_rejections(cls: type[Message], payload: bytes, reason: str) -> None:
 
 def test_payload_of_the_wrong_python_type() -> None:
     with pytest.raises(MessageError, match="not bytes"):
-        decode("text", Wrench)  # type: ignore[arg-type]
+        decode("text", Wrench)  # type: ignore[arg-type]  # a str on purpose: decode must refuse it
 
 
 def test_accepts_bytearray_and_memoryview() -> None:
@@ -304,7 +308,7 @@ def test_frame_from_image_takes_non_contiguous_arrays_and_refuses_others() -> No
     assert (frame.width, frame.height) == (4, 8) and np.array_equal(frame.image(), img)
     for bad in (np.zeros((4, 4), dtype=np.uint16), np.zeros((4, 4, 3), dtype=np.uint8), [[1, 2]]):
         with pytest.raises(ValueError, match="2-D uint8"):
-            Frame.from_image(bad, stamp_ns=1)  # type: ignore[arg-type]
+            Frame.from_image(bad, stamp_ns=1)  # type: ignore[arg-type]  # on purpose: from_image must refuse it
 
 
 # ---------------------------------------------------------------------------- field table

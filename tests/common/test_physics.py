@@ -53,7 +53,8 @@ def test_validity_ratio_of_the_notes():
     assert contact_radius_m(1.0, PAPER) / PAPER.radius_m == pytest.approx(0.31, abs=0.005)
     assert contact_radius_m(22.8, PAPER) / PAPER.radius_m == pytest.approx(0.87, abs=0.01)
     assert hertz_validity_warning(contact_radius_m(0.5, PAPER), PAPER) is None
-    assert "a/R" in hertz_validity_warning(contact_radius_m(2.0, PAPER), PAPER)
+    warning = hertz_validity_warning(contact_radius_m(2.0, PAPER), PAPER)
+    assert warning is not None and "a/R" in warning
 
 
 def test_stick_radius_ends():

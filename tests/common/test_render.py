@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -119,9 +120,9 @@ def test_gradient_is_additive_and_zero_at_the_centre() -> None:
         {"dot_level": -1.0},
     ],
 )
-def test_bad_arguments_raise_value_error(kwargs: dict[str, float]) -> None:
+def test_bad_arguments_raise_value_error(kwargs: dict[str, Any]) -> None:
     with pytest.raises(ValueError):
-        render_contact(**kwargs)  # type: ignore[arg-type]
+        render_contact(**kwargs)
 
 
 def test_no_contact_renders_the_background() -> None:

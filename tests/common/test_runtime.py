@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import gc
 import math
 import signal
@@ -81,7 +82,7 @@ def test_full_queue_drops_the_oldest_and_counts() -> None:
     order: list[int] = []
     with ZenohRuntime("solo", "rigsolo", loopback_config(), queue_size=3, status_period_s=None) as rt:
         for i in range(5):
-            rt.call_soon(lambda i=i: order.append(i))
+            rt.call_soon(functools.partial(order.append, i))
         assert rt.dropped == 2
         rt.call_later(0.05, rt.request_stop)
         assert rt.run() == 0
@@ -146,7 +147,7 @@ def test_run_returns_the_exit_code_given_to_request_stop() -> None:
         assert rt.run() == 7
 
 
-def test_bad_payloads_are_counted_not_raised(open_session) -> None:  # type: ignore[no-untyped-def]
+def test_bad_payloads_are_counted_not_raised(open_session) -> None:
     got: list[Wrench] = []
     with ZenohRuntime("solo", "rigsolo", loopback_config(), status_period_s=None) as rt:
         rt.subscribe("solo/w", Wrench, got.append)

@@ -11,6 +11,7 @@ the two agree to rounding.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import cv2
 import numpy as np
@@ -22,6 +23,10 @@ from common import subpixel, vision
 from common.render import render_contact
 
 BAND = 3
+
+#: what both passes take: the grey levels around the contact, its segmentation, the
+#: box's offset in them, the dot's centroid and the dot's box (x, y, w, h)
+Crop = tuple[np.ndarray, vision._Segmentation, int, int, tuple[float, float], tuple[int, int, int, int]]
 
 
 def _square(size: int) -> np.ndarray:
@@ -43,7 +48,7 @@ def _plane(g: np.ndarray, mask: np.ndarray) -> tuple[float, float, float]:
     return float(coef[0]), float(coef[1]), float(coef[2])
 
 
-def _crop(image: np.ndarray, grey: np.ndarray | None = None):
+def _crop(image: np.ndarray, grey: np.ndarray | None = None) -> Crop | None:
     """Segment like common.vision and return what both passes take (None: no dot)."""
     seg = image
     grey = image if grey is None else grey
@@ -62,7 +67,10 @@ def _crop(image: np.ndarray, grey: np.ndarray | None = None):
     return g, sg, ox, oy, (dx + ox, dy + oy), (hx + ox, hy + oy, hw, hh)
 
 
-def _reference(g, sg, ox, oy, dot, hole) -> dict[str, object]:
+def _reference(
+    g: np.ndarray, sg: vision._Segmentation, ox: int, oy: int, dot: tuple[float, float],
+    hole: tuple[int, int, int, int],
+) -> dict[str, Any]:
     ch, cw = g.shape
     bh, bw = sg.filled.shape
     filled = np.zeros((ch, cw), np.uint8)
@@ -107,16 +115,19 @@ def _reference(g, sg, ox, oy, dot, hole) -> dict[str, object]:
             "sum_y": float(cov.sum(axis=1) @ ys), "dot": (dot_x, dot_y)}
 
 
-def _compiled(g, sg, ox, oy, dot, hole) -> np.ndarray:
+def _compiled(
+    g: np.ndarray, sg: vision._Segmentation, ox: int, oy: int, dot: tuple[float, float],
+    hole: tuple[int, int, int, int],
+) -> np.ndarray:
     return subpixel.measure(g, sg.filled, sg.holes, ox, oy, BAND, *hole, *dot, vision._DOT_PAD_PX,
                             vision._DOT_APERTURE_PX, vision._DOT_ITERATIONS)
 
 
-def _agree(args) -> None:
+def _agree(args: Crop) -> None:
     r = _compiled(*args)
     ref = _reference(*args)
     assert r[0] == 0
-    area = sum(ref["q"])  # type: ignore[arg-type]
+    area = sum(ref["q"])
     assert r[7:11] == pytest.approx(ref["q"], abs=1e-9 * area)
     assert (r[11], r[12]) == pytest.approx((ref["sum_x"], ref["sum_y"]), rel=1e-9)
     assert tuple(r[1:4]) == pytest.approx(ref["fg"], rel=1e-7, abs=1e-7)
@@ -142,6 +153,7 @@ def test_matches_the_numpy_formulation(a, ox, oy, noise, blur, gx, dot_r, seed) 
                            blur_sigma_px=blur, gradient=(gx, -gx / 2), background_level=40.0, rng=seed)
     args = _crop(image)
     assume(args is not None)  # a small dot under blur and noise may not survive the median
+    assert args is not None
     _agree(args)
 
 

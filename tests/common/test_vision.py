@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import cv2
 import numpy as np
@@ -13,14 +14,14 @@ from hypothesis import strategies as st
 from common.errors import ContactImageError
 from common.physics import eccentricity_of_offset, offset_of_eccentricity
 from common.render import render_contact
-from common.vision import ContactMeasurement, Template, analyze_contact, eccentricity
+from common.vision import ContactMeasurement, Method, Template, analyze_contact, eccentricity
 
 DOT = (150.3, 118.6)
 
 
 def _reason(image: object, **kwargs: object) -> str:
     with pytest.raises(ContactImageError) as info:
-        analyze_contact(image, **kwargs)  # type: ignore[arg-type]
+        analyze_contact(image, **kwargs)  # type: ignore[arg-type]  # bad images and options on purpose
     return info.value.reason
 
 
@@ -46,7 +47,7 @@ def test_bad_image(image: object) -> None:
 
 
 @pytest.mark.parametrize("method", ["binary", "subpixel"])
-def test_no_contact(method: str) -> None:
+def test_no_contact(method: Method) -> None:
     assert _reason(np.full((240, 320), 20, np.uint8), method=method) == "no_contact"
     noise = render_contact(radius_px=0.0, noise_sigma=3.0, rng=1)
     assert _reason(noise, method=method) == "no_contact"
@@ -55,7 +56,7 @@ def test_no_contact(method: str) -> None:
 
 
 @pytest.mark.parametrize("method", ["binary", "subpixel"])
-def test_contact_at_border(method: str) -> None:
+def test_contact_at_border(method: Method) -> None:
     img = render_contact(radius_px=40.0, dot_px=(30.0, 120.0))
     assert _reason(img, method=method) == "contact_at_border"
     img = render_contact(radius_px=60.0, dot_px=(160.0, 200.0))
@@ -63,21 +64,21 @@ def test_contact_at_border(method: str) -> None:
 
 
 @pytest.mark.parametrize("method", ["binary", "subpixel"])
-def test_no_dot(method: str) -> None:
+def test_no_dot(method: Method) -> None:
     assert _reason(render_contact(radius_px=40.0, dot_radius_px=0.0), method=method) == "no_dot"
     # A dot too small to survive the 5 x 5 median is no dot either.
     assert _reason(render_contact(radius_px=40.0, dot_radius_px=1.2), method=method) == "no_dot"
 
 
 @pytest.mark.parametrize("method", ["binary", "subpixel"])
-def test_several_dots(method: str) -> None:
+def test_several_dots(method: Method) -> None:
     img = render_contact(radius_px=40.0, dot_px=DOT)
     cv2.circle(img, (170, 110), 4, 30, -1)
     assert _reason(img, method=method) == "several_dots"
 
 
 @pytest.mark.parametrize("method", ["binary", "subpixel"])
-def test_dot_outside_contact(method: str) -> None:
+def test_dot_outside_contact(method: Method) -> None:
     img = render_contact(radius_px=40.0, offset_px=(40.0, 0.0), dot_px=DOT, dot_radius_px=4.5)
     assert _reason(img, method=method) == "dot_outside_contact"
 
@@ -93,14 +94,14 @@ def test_bad_arguments_raise_value_error() -> None:
         {"edge_band_px": 0},
     ):
         with pytest.raises(ValueError):
-            analyze_contact(img, **kwargs)  # type: ignore[arg-type]
+            analyze_contact(img, **kwargs)
 
 
 # --------------------------------------------------------------------------- conventions
 
 
 @pytest.mark.parametrize("method", ["binary", "subpixel"])
-def test_quadrants_are_counter_clockwise_on_screen(method: str) -> None:
+def test_quadrants_are_counter_clockwise_on_screen(method: Method) -> None:
     # Contact moved right (+x) and up (-y on screen) from the dot: the
     # upper-right quadrant S1 holds the most, the lower-left S3 the least.
     img = render_contact(radius_px=40.0, offset_px=(12.0, -8.0), dot_px=DOT)
@@ -148,24 +149,21 @@ def test_small_image_without_the_coarse_pass() -> None:
 
 
 def _case(
-    a: float, x: float, y: float, u: float, v: float, **render: float
-) -> tuple[int, tuple[float, float], dict[str, object]]:
+    a: float, x: float, y: float, u: float, v: float, **render: Any
+) -> tuple[int, tuple[float, float], dict[str, Any]]:
     size = math.ceil(3.0 * a + 60.0)
     dot = (size / 2.0 + u, size / 2.0 + v)
-    kwargs: dict[str, object] = {"width": size, "height": size, "radius_px": a, "dot_px": dot}
+    kwargs: dict[str, Any] = {"width": size, "height": size, "radius_px": a, "dot_px": dot}
     kwargs.update(render)
     return size, dot, kwargs
 
 
 def _measure(
-    a: float, x: float, y: float, u: float, v: float, method: str, seed: int = 0, **render: float
+    a: float, x: float, y: float, u: float, v: float, method: Method, seed: int = 0, **render: Any
 ) -> tuple[ContactMeasurement, ContactMeasurement, tuple[float, float]]:
     _, dot, kwargs = _case(a, x, y, u, v, **render)
-    tmpl = analyze_contact(render_contact(rng=seed, **kwargs), method=method)  # type: ignore[arg-type]
-    target = analyze_contact(
-        render_contact(offset_px=(x * a, y * a), rng=seed + 1, **kwargs),  # type: ignore[arg-type]
-        method=method,  # type: ignore[arg-type]
-    )
+    tmpl = analyze_contact(render_contact(rng=seed, **kwargs), method=method)
+    target = analyze_contact(render_contact(offset_px=(x * a, y * a), rng=seed + 1, **kwargs), method=method)
     return target, tmpl, dot
 
 
@@ -320,9 +318,9 @@ def test_contact_larger_than_its_coarse_location_is_redone_on_the_whole_image(
     expected = analyze_contact(img)
     real_resize = cv2.resize
 
-    def half_seen(src: np.ndarray, *args: object, **kwargs: object) -> np.ndarray:
+    def half_seen(src: np.ndarray, *args: Any, **kwargs: Any) -> np.ndarray:
         # The coarse pass sees only the left half of the contact.
-        small = real_resize(src, *args, **kwargs)  # type: ignore[call-overload]
+        small = real_resize(src, *args, **kwargs)
         small[:, 80:] = 20
         return small
 

@@ -30,7 +30,7 @@ def test_a_stream_that_keeps_another_clock_is_taken_after_a_run_of_it() -> None:
     """A recording replayed with its own stamps (a day old), or a host's clock off: after
     REANCHOR_AFTER messages in a row at one offset the stream's offset is taken (and
     reported); an outlier among them is still rejected."""
-    check, said = StampCheck(), []
+    check, said = StampCheck(), list[str]()
     day = 24 * HOUR
     verdicts = [check.reject("frame", T0 - day + i * 40 * MS, T0 + i * 40 * MS, said.append) for i in range(40)]
     n = StampCheck.REANCHOR_AFTER

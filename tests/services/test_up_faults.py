@@ -75,7 +75,7 @@ def _session_config(up: Any, router: str, user: str) -> zenoh.Config:
     creds = re.search(r"access control on, credentials (\S+)", up.output())
     if creds is None:
         return loopback_config(connect=[router])
-    return zenoh_config(mode="peer", connect=[router], credentials=creds.group(1), user=user)  # type: ignore[call-arg, unused-ignore]
+    return zenoh_config(mode="peer", connect=[router], credentials=creds.group(1), user=user)
 
 
 @contextlib.contextmanager

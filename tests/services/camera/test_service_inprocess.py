@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import threading
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -23,6 +24,7 @@ from services.camera.camera import (
     CameraConfig,
     FileCameraConfig,
     FrameNotReady,
+    OpenCVCameraConfig,
     SimCameraConfig,
 )
 from services.camera.service import CameraService
@@ -53,12 +55,12 @@ def test_file_source_is_paced_on_deadlines_and_ends(tmp_path: Path) -> None:
 
 def truth(**overrides: float) -> SimTruth:
     """A SimTruth of a gripped, tangentially loaded finger (unstamped unless given)."""
-    values = dict(
+    values: dict[str, Any] = dict(
         phi=0.3, mu=0.8, grip_force_n=1.0, load_force_n=0.2, contact_radius_m=0.006,
         displacement_m=0.002, gross_slip=False, object_slip_m=0.0,
     )
     values.update(overrides)
-    return SimTruth(**values)  # type: ignore[arg-type]
+    return SimTruth(**values)
 
 
 def bright_box(image: np.ndarray) -> tuple[float, float, float]:
@@ -234,8 +236,8 @@ def test_flags_win_over_rig_toml_which_wins_over_defaults(tmp_path: Path) -> Non
 
 def test_flags_map_onto_the_opencv_config() -> None:
     config = config_from_args(parse("--device", "/dev/video2", "--latency-ms", "12", "--no-driver-stamp"))
-    assert config.backend == "opencv"
-    assert (config.device, config.latency_ms, config.driver_stamp) == ("/dev/video2", 12.0, False)  # type: ignore[attr-defined]
+    assert config.backend == "opencv" and isinstance(config, OpenCVCameraConfig)
+    assert (config.device, config.latency_ms, config.driver_stamp) == ("/dev/video2", 12.0, False)
 
 
 def test_bad_flag_values_are_config_errors() -> None:

@@ -17,7 +17,7 @@ from common.inprocess import InProcessBus
 from common.messages import CurrentCommand, MotorState, SlipEstimate, decode, encode
 from common.transmission import Transmission
 from services.controller.service import ControllerService, ControllerSettings
-from tests.conftest import ProcessManager, wait_until
+from tests.conftest import ProcessManager, ServiceProcess, wait_until
 
 HELD_N = 20.2  # the grip the controller found on the drive
 HELD_A = Transmission().current_for_force_a(HELD_N)
@@ -76,7 +76,7 @@ def commands(zenoh_session: zenoh.Session, rig_name: str) -> Iterator[Commands]:
     c._sub.undeclare()
 
 
-def _controller(processes: ProcessManager, router: str, rig: str, *flags: str):  # type: ignore[no-untyped-def]
+def _controller(processes: ProcessManager, router: str, rig: str, *flags: str) -> ServiceProcess:
     return processes.python("-m", "services.controller", "--rig", rig, "--connect", router,
                             "--log-level", "INFO", *flags, name="controller")
 

@@ -2,7 +2,7 @@
 
 import pytest
 
-from services.estimator.alignment import Lookup, WrenchBuffer, WrenchSample
+from services.estimator.alignment import Aligned, Lookup, WrenchBuffer, WrenchSample
 
 MS = 1_000_000
 
@@ -11,12 +11,18 @@ def _s(seq, t_ms, fx, valid=True):
     return WrenchSample(int(t_ms * MS), seq, (fx, 2 * fx, -1.0), (0.0, 0.0, 0.0), valid)
 
 
+def _found(b: WrenchBuffer, stamp_ns: int, extrapolate: bool = False) -> Aligned:
+    """The wrench a lookup that must succeed finds."""
+    status, w = b.lookup(stamp_ns, extrapolate=extrapolate)
+    assert status is Lookup.OK and w is not None, status
+    return w
+
+
 def test_interpolates_between_neighbours():
     b = WrenchBuffer(max_skew_ns=5 * MS)
     b.add(_s(0, 10, 1.0))
     b.add(_s(1, 12, 3.0))
-    status, w = b.lookup(int(10.5 * MS))
-    assert status is Lookup.OK
+    w = _found(b, int(10.5 * MS))
     assert w.force_n == pytest.approx((1.5, 3.0, -1.0))
     assert w.skew_ns == int(1.5 * MS)
 
@@ -25,7 +31,7 @@ def test_exact_stamp_and_wait_and_too_old():
     b = WrenchBuffer(capacity=3)
     for i in range(5):
         b.add(_s(i, 10 + 2 * i, float(i)))
-    assert b.lookup(14 * MS)[1].force_n[0] == 2.0
+    assert _found(b, 14 * MS).force_n[0] == 2.0
     assert b.lookup(19 * MS)[0] is Lookup.WAIT
     assert b.lookup(11 * MS)[0] is Lookup.TOO_OLD  # capacity 3 keeps 14, 16, 18
     assert WrenchBuffer().lookup(0)[0] is Lookup.EMPTY
@@ -49,7 +55,7 @@ def test_out_of_order_and_duplicates():
     assert not b.add(_s(1, 12, 2.0))  # same seq
     assert not b.add(_s(7, 14, 9.0))  # same stamp
     assert b.duplicates == 2
-    assert b.lookup(13 * MS)[1].force_n[0] == pytest.approx(3.0)
+    assert _found(b, 13 * MS).force_n[0] == pytest.approx(3.0)
 
 
 def test_extrapolation_extends_the_recent_line_and_never_beats_interpolation():
@@ -58,16 +64,15 @@ def test_extrapolation_extends_the_recent_line_and_never_beats_interpolation():
     b.add(_s(1, 10, 1.0))
     b.add(_s(2, 12, 2.0))  # a ramp of 0.5 per ms
     assert b.lookup(13 * MS)[0] is Lookup.WAIT  # the default waits for the sample after
-    status, w = b.lookup(13 * MS, extrapolate=True)
-    assert status is Lookup.OK
+    w = _found(b, 13 * MS, extrapolate=True)
     assert w.force_n == pytest.approx((2.5, 5.0, -1.0))  # on the line, not held at 2.0
     assert w.skew_ns == 1 * MS  # the newest sample's age
     # only the samples of the last max_skew count: from 13.5 ms, the one at 8 ms is out
     off = WrenchBuffer(max_skew_ns=5 * MS)
     for i, (t, fx) in enumerate([(8, 100.0), (10, 1.0), (12, 2.0)]):
         off.add(_s(i, t, fx))
-    assert off.lookup(int(13.5 * MS), extrapolate=True)[1].force_n[0] == pytest.approx(2.75)
-    assert b.lookup(11 * MS, extrapolate=True)[1].force_n[0] == pytest.approx(1.5)  # bracketed: interpolated
+    assert _found(off, int(13.5 * MS), extrapolate=True).force_n[0] == pytest.approx(2.75)
+    assert _found(b, 11 * MS, extrapolate=True).force_n[0] == pytest.approx(1.5)  # bracketed: interpolated
     lone = WrenchBuffer(max_skew_ns=5 * MS)
     lone.add(_s(0, 0, 1.0))
     lone.add(_s(1, 10, 1.0))

@@ -7,6 +7,7 @@ import json
 import logging
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -38,9 +39,9 @@ class Rig:
     """An estimator on an in-process bus fed a rendered contact: the load along +y at its
     Cattaneo-Mindlin displacement, the wrench at 500 Hz, a frame every 40 ms."""
 
-    def __init__(self, bus: InProcessBus, **settings: object) -> None:
+    def __init__(self, bus: InProcessBus, **settings: Any) -> None:
         self.bus = bus
-        self.est = EstimatorService(EstimatorSettings(**settings))  # type: ignore[arg-type]
+        self.est = EstimatorService(EstimatorSettings(**settings))
         bus.add(self.est)
         self.out: list[tuple[SlipEstimate, float]] = []  # (estimate, true phi at its stamp)
         self._truth: dict[int, float] = {}

@@ -15,6 +15,7 @@ import struct
 import time
 import uuid
 from collections.abc import Iterator
+from typing import Any
 
 import can
 import numpy as np
@@ -37,14 +38,14 @@ MATRIX = tuple(
 OFFSETS = (0x0102, 0x0304, 0x0506, -2, 0x0708, -32768)
 
 
-def _config(firmware: tuple[int, int, int], **extra: object) -> SimulatedBoardConfig:
+def _config(firmware: tuple[int, int, int], **extra: Any) -> SimulatedBoardConfig:
     return SimulatedBoardConfig(
         firmware=FirmwareVersion(*firmware),
         matrix=MATRIX,
         offset_counts=OFFSETS,
         counts_per_torque=0x01020304,
         serial="FT24117",
-        **extra,  # type: ignore[arg-type]
+        **extra,
     )
 
 

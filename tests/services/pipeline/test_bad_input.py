@@ -12,13 +12,23 @@ import signal
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
 
 import msgpack
 import numpy as np
 import zenoh
 
 from common import keys
-from common.messages import CurrentCommand, Frame, SlipEstimate, Status, Wrench, decode, encode
+from common.messages import (
+    CurrentCommand,
+    Frame,
+    Message,
+    SlipEstimate,
+    Status,
+    Wrench,
+    decode,
+    encode,
+)
 from tests.conftest import ProcessManager, wait_until
 from tests.services.pipeline.test_processes import AliveWatcher, service_args
 
@@ -29,12 +39,13 @@ def pack(obj: object) -> bytes:
     return msgpack.packb(obj, use_bin_type=True)
 
 
-def wire(msg: object) -> dict:
+def wire(msg: Message) -> dict[str, Any]:
     """The wire map of a good message, to spoil one field at a time."""
-    return msgpack.unpackb(encode(msg), raw=False)  # type: ignore[arg-type]
+    out: dict[str, Any] = msgpack.unpackb(encode(msg), raw=False)
+    return out
 
 
-def spoilt(msg: object, **changes: object) -> bytes:
+def spoilt(msg: Message, **changes: object) -> bytes:
     """``msg`` on the wire with fields changed; a change to ``...`` removes the field."""
     m = wire(msg)
     for name, value in changes.items():
@@ -151,9 +162,10 @@ def test_bad_input_is_counted_and_survived(
     sent = {keys.FRAME: bad_frames(rng), keys.WRENCH: bad_wrenches(rng), keys.SLIP: bad_slips(rng)}
     for key, payloads in sent.items():  # each one really is rejected by decode
         cls = keys.message_type_for(key)
+        assert cls is not None, key
         for p in payloads:
             try:
-                decode(p, cls)  # type: ignore[arg-type]
+                decode(p, cls)
             except ValueError:
                 continue
             raise AssertionError(f"{key}: {p[:80]!r} decodes")
@@ -197,8 +209,11 @@ def test_bad_input_is_counted_and_survived(
             session.put(keys.full_key(rig_name, key), p, congestion_control=zenoh.CongestionControl.BLOCK)
 
     for name, count in expected.items():
-        wait_until(lambda name=name, count=count: statuses.rejected(name) == count, 15.0,
-                   what=f"{name} rejected == {count} (now {statuses.rejected(name)})")
+
+        def all_rejected(name: str = name, count: int = count) -> bool:  # mypy infers no lambda with a default
+            return statuses.rejected(name) == count
+
+        wait_until(all_rejected, 15.0, what=f"{name} rejected == {count} (now {statuses.rejected(name)})")
     assert est.alive and ctl.alive
 
     # still working: a good frame gets an estimate (registering the template), and the

@@ -96,9 +96,10 @@ def flood_round(total: int = ROUND) -> list[tuple[str, bytes]]:
     flat = []
     for key, payloads in sent.items():
         cls = keys.message_type_for(key)
+        assert cls is not None, key
         for p in payloads:
             with pytest.raises(ValueError):
-                decode(p, cls)  # type: ignore[arg-type]
+                decode(p, cls)
             flat.append((key, p))
     return [flat[i % len(flat)] for i in range(total)]
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import signal
 import threading
 import time
@@ -294,6 +295,10 @@ def test_current_follows_the_load(run: str, request: pytest.FixtureRequest) -> N
 # ---------------------------------------------------------------------------- in-process replay
 
 
+def _keep_payload(bucket: list[bytes], key: str, payload: bytes, recv_ns: int) -> None:
+    bucket.append(payload)
+
+
 def run_inprocess_raw(inputs: list[tuple[int, str, bytes]], until_ns: int,
                       rig: str = keys.DEFAULT_RIG) -> tuple[list[bytes], list[bytes]]:
     """Publish ``(stamp_ns, key, payload)`` raw, each at its stamp, to the estimator and the
@@ -305,7 +310,7 @@ def run_inprocess_raw(inputs: list[tuple[int, str, bytes]], until_ns: int,
         bus.add(ControllerService(ControllerSettings(stale_after_ms=STALE_AFTER_MS, resume_wait_ms=0.0)), rig=rig)
         probe = bus.runtime("probe", rig)
         for key in out:
-            probe.subscribe_raw(keys.full_key(rig, key), lambda k, p, t, key=key: out[key].append(p))
+            probe.subscribe_raw(keys.full_key(rig, key), functools.partial(_keep_payload, out[key]))
         feeder = bus.runtime("feeder", rig)
         for stamp_ns, key, payload in inputs:
             bus.run_until(max(stamp_ns, bus.now_ns))

@@ -8,7 +8,7 @@ from collections.abc import Callable
 import pytest
 import zenoh
 
-from tests.conftest import wait_until
+from tests.conftest import has_subscribers, wait_until
 
 
 def endpoint(port: int) -> str:
@@ -40,4 +40,4 @@ def session_to(open_session: Callable[..., zenoh.Session]) -> Callable[..., zeno
 
 def wait_matching(publisher: zenoh.Publisher, timeout_s: float = 20.0) -> None:
     """Wait until some subscriber matches ``publisher`` (the process under test is up)."""
-    wait_until(lambda: publisher.matching_status.matching, timeout_s, what="a matching subscriber")
+    wait_until(lambda: has_subscribers(publisher), timeout_s, what="a matching subscriber")

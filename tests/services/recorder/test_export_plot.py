@@ -121,6 +121,7 @@ def test_export_writes_nan_as_null_and_the_schema_allows_it(tmp_path):
     assert obj["phi"] is None and obj["reason"] == "no_contact"
     with open(out, "rb") as f:
         summary = make_reader(f, validate_crcs=True).get_summary()
+    assert summary is not None
     schema = json.loads(next(iter(summary.schemas.values())).data)
     assert schema["properties"]["phi"]["type"] == ["number", "null"]
 

@@ -14,6 +14,7 @@ import signal
 import threading
 import time
 from pathlib import Path
+from typing import IO, cast
 
 import msgpack
 import pytest
@@ -326,7 +327,7 @@ class _StuckFile:
 def test_full_backlog_drops_and_counts_without_holding_the_caller_back():
     stuck = _StuckFile()
     stuck.release.set()
-    writer = mcapio.RecordingWriter(stuck, chunk_size_bytes=64 * 1024)
+    writer = mcapio.RecordingWriter(cast(IO[bytes], stuck), chunk_size_bytes=64 * 1024)  # a duck-typed raw file
     stuck.release.clear()  # from now on the disk hangs
     thread = WriterThread(writer, chunk_age_s=0.05, max_queue_bytes=1 << 20, on_error=print,
                           overflow="drop")

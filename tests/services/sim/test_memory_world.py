@@ -47,7 +47,8 @@ def test_contact_model_is_checked():
         RigModel(contact_model="hysteresis")
     assert RigModel().contact_model == "cattaneo"
     assert _world(0.5, 5.0, "cattaneo").rows is None
-    assert _world(0.5, 5.0).rows.u.shape == (1, MEMORY_SPRINGS)
+    rows = _world(0.5, 5.0).rows
+    assert rows is not None and rows.u.shape == (1, MEMORY_SPRINGS)
 
 
 def test_monotonic_load_matches_the_cattaneo_world():
@@ -66,6 +67,7 @@ def test_monotonic_load_matches_the_cattaneo_world():
             worst = max(worst, error)
         else:
             worst_small = max(worst_small, error)
+    assert memory.rows is not None
     dx = memory.rows._dx
     assert worst < 1e-4
     assert worst_small < dx / memory.contact_radius_m
@@ -119,7 +121,7 @@ def test_gross_slip_saturates_and_the_contact_remembers_the_slide():
         assert w.sliding and w.gross_slip_events == 1
     # while sliding the camera sees the phi = 1 displacement, as in the cattaneo world
     assert memory.displacement_m == pytest.approx(cattaneo.displacement_m, rel=1e-5)
-    assert memory.rows.sliding[0]
+    assert memory.rows is not None and memory.rows.sliding[0]
     for w in (memory, cattaneo):
         _hold(w, grip, 1.0, 0.2)  # the load drops below mu_k f_g: the object stops and sticks
         assert not w.sliding and w.slip_m > 0
