@@ -33,6 +33,7 @@ from common import keys
 from common.errors import ConfigError, MessageError, SlipgripError
 from common.messages import SlipEstimate, decode
 from common.physics import Finger
+from common.settings import add_args, from_args, setting
 from services.estimator.offline import build_parser as est_parser
 from services.estimator.offline import run_offline
 from services.recorder.mcapio import RecordingError, iter_messages
@@ -151,27 +152,35 @@ def write_rig_toml(path: Path, fit: ComplianceFit, finger: Finger) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
+@dataclass(frozen=True)
+class CalibrationSettings:
+    """The switches of ``slipgrip calibrate compliance``."""
+
+    sim: bool = setting(False, "calibrate the simulated rig (lockstep)")
+    rig_youngs_modulus_pa: float | None = setting(
+        None, "--sim: the simulated finger's true E, Pa", show="Table I")
+    poisson_ratio: float = setting(Finger().poisson_ratio, "the finger's nu, of E_eff = 2 (1 + nu) G_eff")
+    min_load_n: float = setting(DEFAULT_MIN_LOAD_N, "smallest tangential load of the fit, N")
+    max_load_n: float = setting(DEFAULT_MAX_LOAD_N, "largest tangential load of the fit, N")
+    write: str | None = setting(None, "write [finger] youngs_modulus_pa", metavar="rig.toml")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="slipgrip calibrate", description=__doc__.splitlines()[0])
     p.add_argument("what", choices=("compliance",), help="what to calibrate")
     p.add_argument("recording", nargs="?", help="REC.mcap of small loads at a steady grip")
-    p.add_argument("--sim", action="store_true", help="calibrate the simulated rig (lockstep)")
-    p.add_argument("--rig-youngs-modulus-pa", type=float, default=None,
-                   help="--sim: the simulated finger's true E (default: Table I)")
-    p.add_argument("--poisson-ratio", type=float, default=Finger().poisson_ratio)
-    p.add_argument("--min-load-n", type=float, default=DEFAULT_MIN_LOAD_N)
-    p.add_argument("--max-load-n", type=float, default=DEFAULT_MAX_LOAD_N)
-    p.add_argument("--write", default=None, metavar="rig.toml", help="write [finger] youngs_modulus_pa")
+    add_args(p, CalibrationSettings)
     return p
 
 
 def calibrate(args: argparse.Namespace) -> ComplianceFit:
-    if args.sim == bool(args.recording):
+    settings = from_args(CalibrationSettings, args)
+    if settings.sim == bool(args.recording):
         raise ConfigError("give either a recording or --sim")
     with tempfile.TemporaryDirectory() as tmp:
-        if args.sim:
+        if settings.sim:
             path = Path(tmp) / "calibration.mcap"
-            run_sim_calibration(path, args.rig_youngs_modulus_pa)
+            run_sim_calibration(path, settings.rig_youngs_modulus_pa)
         else:
             path = Path(args.recording)
             if not path.is_file():
@@ -181,12 +190,13 @@ def calibrate(args: argparse.Namespace) -> ComplianceFit:
                 run_offline(str(path), str(est), est_parser().parse_args([str(path), "-o", str(est)]),
                             progress=False)
                 path = est
-        return fit_from_recording(path, args.poisson_ratio, min_load_n=args.min_load_n,
-                                  max_load_n=args.max_load_n)
+        return fit_from_recording(path, settings.poisson_ratio, min_load_n=settings.min_load_n,
+                                  max_load_n=settings.max_load_n)
 
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
+    settings = from_args(CalibrationSettings, args)
     try:
         fit = calibrate(args)
     except (ConfigError, RecordingError, SlipgripError) as err:
@@ -197,8 +207,8 @@ def main(argv: list[str]) -> int:
           f"from {fit.frames} frames (residual {fit.residual_rms_m * 1e9:.0f} nm RMS)")
     print(f"G_eff = {fit.shear_modulus_pa:.1f} Pa, E_eff = {fit.youngs_modulus_pa:.1f} Pa "
           f"(nominal {nominal.youngs_modulus_pa:.0f} Pa, {100 * (fit.youngs_modulus_pa / nominal.youngs_modulus_pa - 1):+.1f} %)")
-    if args.write:
-        write_rig_toml(Path(args.write), fit, Finger(youngs_modulus_pa=fit.youngs_modulus_pa,
-                                                     poisson_ratio=args.poisson_ratio))
-        print(f"wrote {args.write}: use it with --config {args.write}")
+    if settings.write:
+        write_rig_toml(Path(settings.write), fit, Finger(youngs_modulus_pa=fit.youngs_modulus_pa,
+                                                         poisson_ratio=settings.poisson_ratio))
+        print(f"wrote {settings.write}: use it with --config {settings.write}")
     return 0
