@@ -239,7 +239,6 @@ class HistoryEstimator:
         a = contact_radius_m
         if not self.registered:
             self.register(a, 0.0)
-        path, load_n = smoothed_path(path, load_n)
         memory = self._advance(a, load_n, path)
         predicted = np.stack([memory, self._cattaneo(a, load_n)])  # (families, K)
         # the measured delta as each candidate reads it: the template's own offset added back
@@ -310,34 +309,6 @@ class HistoryEstimator:
             frames=self.weight,
             model=FAMILIES[family],
         )
-
-
-def smoothed_path(path: Sequence[tuple[float, float]] | None,
-                  load_n: float) -> tuple[list[tuple[float, float]] | None, float]:
-    """The loads of ``path`` and the frame's own ``load_n`` replaced by a straight line
-    fitted to them (least squares over the sample index; the force sensor samples at a
-    steady rate, and the frame's load is the last point); the radii are kept.
-
-    Why: the sensor's noise on the load is not load on the contact, but the memory
-    family reads every wiggle of it as a reversal of the tangential force, and
-    Mindlin-Deresiewicz remembers reversals: after the noise's excursions the bank's
-    delta lies above the monotonic curve, which the fit takes for a higher mu. The
-    noise also enters every candidate's prediction through its own slope d delta /
-    d f_l, flatter at high mu (errors in the variables), so it favours high mu, and
-    the memory family over the memoryless one. With the estimator alone on a hold at
-    0.3 N (mu 0.8, 2 mN a sample, bench/test_slip_history.py): mu_hat 0.86-0.87 from
-    the raw samples, 0.78-0.80 from the fitted line. A line is exact for a steady
-    ramp; at a kink of the load within the frame it is off by a fraction of the load's
-    change over the frame. Without a path (no force samples between the frames) the
-    frame's load is kept."""
-    if not path or len(path) < 2:
-        return (list(path) if path else None), load_n
-    loads = np.array([f for _, f in path] + [load_n])
-    index = np.arange(len(loads), dtype=float)
-    centred = index - index.mean()
-    slope = float(centred @ (loads - loads.mean())) / float(centred @ centred)
-    fitted = loads.mean() + slope * centred
-    return [(a, float(f)) for (a, _), f in zip(path, fitted[:-1], strict=True)], float(fitted[-1])
 
 
 def _parabolic_min(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:

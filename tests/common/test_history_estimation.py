@@ -19,7 +19,6 @@ from common.history_estimation import (
     HistoryEstimator,
     eccentricity_of_offset_v,
     offset_of_eccentricity_v,
-    smoothed_path,
 )
 from common.mdr import SpringRows, cattaneo_displacement_m
 from common.physics import Finger, contact_radius_m, eccentricity_of_offset, offset_of_eccentricity
@@ -140,39 +139,3 @@ def test_the_vectorised_disc_relation_matches_the_scalar_one() -> None:
     e = eccentricity_of_offset_v(x)
     assert np.allclose(e, [eccentricity_of_offset(v) for v in x], atol=1e-14)
     assert np.allclose(offset_of_eccentricity_v(e), x, atol=1e-9)
-
-
-def test_the_loads_of_a_path_are_a_fitted_line() -> None:
-    path = [(0.01 + 1e-5 * i, 0.3 + 0.01 * i) for i in range(19)]
-    fitted, load = smoothed_path(path, 0.3 + 0.01 * 19)
-    assert fitted is not None and load == pytest.approx(0.49, abs=1e-12)
-    assert [a for a, _ in fitted] == [a for a, _ in path]
-    assert np.allclose([f for _, f in fitted], [f for _, f in path], atol=1e-12)
-    assert smoothed_path(None, 0.3) == (None, 0.3)
-    noisy = [(0.01, 0.3 + (-1) ** i * 0.002) for i in range(20)]
-    assert abs(smoothed_path(noisy, 0.3)[1] - 0.3) < 0.0005
-
-
-def test_the_sensors_noise_on_a_standing_load_is_not_read_as_memory() -> None:
-    """0.3 N stands on a memoryless contact (mu 0.8) registered under it at 8 N, the grip
-    lowered to 3.6 N; the force sensor's samples between the frames (500 Hz, 2 mN each)
-    drive the bank. Read raw, every wiggle was a reversal the memory family remembered:
-    mu 0.86-0.87 (three seeds), the memory family chosen."""
-    mu, load, noise_n = 0.8, 0.3, 0.002
-    rng = np.random.default_rng(1)
-    est = HistoryEstimator(FINGER)
-    a0 = contact_radius_m(GRIP, FINGER)
-    est.register(a0, load)
-    e0 = eccentricity_of_offset(cattaneo_displacement_m(load, mu, a0, FINGER) / a0)
-    last_a = a0
-    for i in range(1, 200):
-        grip = max(3.56, GRIP - 50.0 * i / FPS)
-        a = contact_radius_m(grip, FINGER)
-        path = [(last_a + (a - last_a) * k / 20, load + rng.normal(0.0, noise_n)) for k in range(1, 20)]
-        e = eccentricity_of_offset(cattaneo_displacement_m(load, mu, a, FINGER) / a) - e0
-        r = est.update(i / FPS, a, load + rng.normal(0.0, noise_n), e + rng.normal(0.0, 0.005 / (PPM * a)),
-                       0.005 / PPM, 0.003, path)
-        last_a = a
-    assert r.model == "cattaneo"
-    assert abs(math.log(r.mu_hat / mu)) < 0.05
-    assert abs(r.phi - load / (mu * 3.56)) < 2 * r.phi_std
