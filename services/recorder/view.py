@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from dataclasses import dataclass
 from typing import Any
 
 import msgpack
@@ -21,6 +22,7 @@ import numpy as np
 from common import keys
 from common.errors import DeviceError
 from common.runtime import run_service
+from common.settings import add_args, from_args, setting
 from common.transport import add_common_args
 from services.recorder import foxglove_json
 from services.recorder.mcapio import key_filter
@@ -63,28 +65,35 @@ def overlay_contact(image: np.ndarray) -> tuple[np.ndarray, str]:
     return rgb, "rgb8"
 
 
-class ViewService:
-    """Relays ``key_expr`` to a Foxglove WebSocket server on ``host:port``."""
+@dataclass(frozen=True)
+class ViewSettings:
+    """The settings of ``slipgrip view``. Raises ValueError for a rate not > 0."""
 
-    def __init__(
-        self,
-        key_expr: str,
-        *,
-        host: str = "127.0.0.1",
-        port: int = DEFAULT_PORT,
-        image_rate_hz: float = 15.0,
-        max_rate_hz: float = 100.0,
-        overlay: bool = True,
-    ) -> None:
-        if image_rate_hz <= 0 or max_rate_hz <= 0:
-            raise ValueError(
-                f"--image-rate-hz {image_rate_hz} and --max-rate-hz {max_rate_hz} must be > 0"
-            )
+    host: str = setting("127.0.0.1", "address to serve on")
+    port: int = setting(DEFAULT_PORT, "port")
+    keys: str | None = setting(None, "zenoh key expression to relay", metavar="EXPR",
+                               show="slipgrip/<rig>/**")
+    image_rate_hz: float = setting(15.0, "frames per second relayed")
+    max_rate_hz: float = setting(100.0, "messages per second relayed per key")
+    no_overlay: bool = setting(False, "do not draw the contact and dot on frames")
+
+    def __post_init__(self) -> None:
+        if not (self.image_rate_hz > 0 and self.max_rate_hz > 0):
+            raise ValueError(f"--image-rate-hz {self.image_rate_hz} and --max-rate-hz "
+                             f"{self.max_rate_hz} must be > 0")
+
+
+class ViewService:
+    """Relays ``key_expr`` to a Foxglove WebSocket server on ``settings.host:port``."""
+
+    def __init__(self, key_expr: str, settings: ViewSettings | None = None) -> None:
+        settings = settings or ViewSettings()
         self.key_expr = key_expr
-        self.host = host
-        self.port = port
-        self._min_gap_ns = {True: round(1e9 / image_rate_hz), False: round(1e9 / max_rate_hz)}
-        self._overlay = overlay
+        self.host = settings.host
+        self.port = settings.port
+        self._min_gap_ns = {True: round(1e9 / settings.image_rate_hz),
+                            False: round(1e9 / settings.max_rate_hz)}
+        self._overlay = not settings.no_overlay
         self._last_ns: dict[str, int] = {}
         self._channels: dict[str, Any] = {}
         self._server: Any = None
@@ -187,29 +196,21 @@ class ViewService:
             self._server = None
 
 
-def main(argv: list[str]) -> int:
-    """Entry point of ``slipgrip view``; returns the exit code."""
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="slipgrip view", description="Live Foxglove WebSocket server relaying the rig's keys."
     )
-    parser.add_argument("--host", default="127.0.0.1", help="address to serve on (default %(default)s)")
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="port (default %(default)s)")
-    parser.add_argument("--keys", default=None, metavar="EXPR",
-                        help="zenoh key expression to relay (default slipgrip/<rig>/**)")
-    parser.add_argument("--image-rate-hz", type=float, default=15.0,
-                        help="frames per second relayed (default %(default)s)")
-    parser.add_argument("--max-rate-hz", type=float, default=100.0,
-                        help="messages per second relayed per key (default %(default)s)")
-    parser.add_argument("--no-overlay", action="store_true",
-                        help="do not draw the contact and dot on frames")
+    add_args(parser, ViewSettings)
     add_common_args(parser)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str]) -> int:
+    """Entry point of ``slipgrip view``; returns the exit code."""
+    args = build_parser().parse_args(argv)
     try:
-        service = ViewService(
-            args.keys or f"{keys.prefix(args.rig)}/**", host=args.host, port=args.port,
-            image_rate_hz=args.image_rate_hz, max_rate_hz=args.max_rate_hz,
-            overlay=not args.no_overlay,
-        )
+        settings = from_args(ViewSettings, args)
+        service = ViewService(settings.keys or f"{keys.prefix(args.rig)}/**", settings)
     except ValueError as err:
         print(f"slipgrip view: {err}", file=sys.stderr)
         return 2

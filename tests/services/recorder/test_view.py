@@ -11,7 +11,8 @@ import pytest
 
 from common import messages as m
 from common.render import render_contact
-from services.recorder.view import overlay_contact
+from common.settings import from_args
+from services.recorder.view import ViewSettings, build_parser, main, overlay_contact
 from tests.conftest import find_free_port, wait_until
 from tests.services.recorder import helpers as h
 from tests.services.recorder.conftest import wait_matching
@@ -129,3 +130,14 @@ def test_port_in_use_is_a_clear_error_and_exit_1(procs):
                       "--port", str(port)], name="view")
         assert view.wait(30) == 1
     assert "is another `slipgrip view` running?" in view.output()
+
+
+def test_the_flags_are_the_view_settings(capsys: pytest.CaptureFixture[str]) -> None:
+    parse = build_parser().parse_args
+    assert from_args(ViewSettings, parse([])) == ViewSettings()
+    assert ViewSettings().host == "127.0.0.1" and ViewSettings().port == 8765
+    given = from_args(ViewSettings, parse(["--port", "9000", "--keys", "a/**", "--image-rate-hz", "5",
+                                           "--no-overlay"]))
+    assert given == ViewSettings(port=9000, keys="a/**", image_rate_hz=5.0, no_overlay=True)
+    assert main(["--max-rate-hz", "0"]) == 2
+    assert "--max-rate-hz 0.0" in capsys.readouterr().err
