@@ -8,7 +8,7 @@ the command line, its help text and the config-file keys are derived from it.
 :func:`add_args` adds ``--max-wait-ms`` to a parser: the flag is the field's name
 with dashes, argparse's type comes from the annotation (``float``, ``int``, ``str``,
 ``Path``, ``X | None``; ``choices`` from a ``Literal``; a ``bool`` is a switch that
-flips the default), and the help ends with the default as :func:`shown_default`
+flips the default; a ``list[X]`` is a repeatable flag, each one appending an ``X``), and the help ends with the default as :func:`shown_default`
 writes it, so no help string and no README table types a default again
 (``tests/test_settings_docs.py`` checks the tables). :func:`from_args` builds the
 dataclass back from the parsed flags and a config file: the key of a setting is
@@ -165,6 +165,11 @@ class Entry:
         return self.kind is bool and self.flag.parse is None
 
     @property
+    def repeated(self) -> bool:
+        """A ``list[X]`` field: a flag given once per item."""
+        return typing.get_origin(self.kind) is list
+
+    @property
     def choices(self) -> tuple[Any, ...] | None:
         if self.flag.choices is not None:
             return self.flag.choices
@@ -176,6 +181,9 @@ class Entry:
     def parse(self) -> Callable[[str], Any]:
         if self.flag.parse is not None:
             return self.flag.parse
+        if self.repeated:
+            (item,) = typing.get_args(self.kind)
+            return item if item in (int, float, str, Path) else str
         choices = self.choices
         if choices is not None:
             return type(choices[0])
@@ -234,8 +242,10 @@ def shown_default(entry: Entry, default: Any = MISSING) -> str:
         return "off"
     if value is True:
         return "on"
-    if value is None:
+    if value is None or (isinstance(value, list) and not value):
         return "none"
+    if isinstance(value, list):
+        return ",".join(map(str, value))
     if isinstance(value, float):
         text = f"{value:g}"
         return text if float(text) == value else repr(value)
@@ -258,6 +268,17 @@ class _Given(argparse.Action):
         setattr(namespace, self.dest, self.const if self.nargs == 0 else values)
         # a new set each time: the parser's default (an empty one) is shared by every parse
         setattr(namespace, GIVEN_ATTR, getattr(namespace, GIVEN_ATTR, frozenset()) | {self.dest})
+
+
+class _Appended(_Given):
+    """argparse's append that records the dest given; the first flag given replaces
+    the default (a new list: the parser's default is shared by every parse)."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: Any, option_string: str | None = None) -> None:
+        given: frozenset[str] = getattr(namespace, GIVEN_ATTR, frozenset())
+        items = list(getattr(namespace, self.dest) or []) if self.dest in given else []
+        super().__call__(parser, namespace, [*items, values], option_string)
 
 
 def argument_group(parser: argparse.ArgumentParser, title: str) -> Any:
@@ -286,7 +307,10 @@ def add_args(parser: argparse.ArgumentParser, cls: type, *, title: str | None = 
         shown = shown_default(e, default if defaults and e.dest in defaults else MISSING)
         # a shown default in brackets says it all: "(required)"
         text = f"{e.flag.help} {shown}" if shown.startswith("(") else f"{e.flag.help} (default {shown})"
-        kwargs: dict[str, Any] = {"default": default, "help": text.replace("%", "%%"), "action": _Given}
+        if e.repeated:
+            text = text.replace(" (default ", " (repeatable; default ", 1)
+        kwargs: dict[str, Any] = {"default": default, "help": text.replace("%", "%%"),
+                                  "action": _Appended if e.repeated else _Given}
         if e.switch:
             kwargs.update(nargs=0, const=not e.default)
         else:
@@ -313,6 +337,10 @@ def _coerce(e: Entry, value: Any, where: str) -> Any:
             return e.flag.convert(value)
         if value is None and e.optional:
             return None
+        if e.repeated:
+            if not isinstance(value, list):
+                raise ConfigError(f"{where} = {value!r}: must be a list")
+            return [e.parse(v) if isinstance(v, str) else v for v in value]
         choices = e.choices
         if isinstance(value, str) and e.kind is not str:
             value = e.parse(value)

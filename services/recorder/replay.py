@@ -30,6 +30,7 @@ from typing import Any, TextIO
 
 from common import keys
 from common.runtime import run_service
+from common.settings import add_args, from_args, setting
 from common.transport import add_common_args
 from services.recorder.mcapio import (
     RecordedMessage,
@@ -82,13 +83,20 @@ class ReplaySettings:
     """What to replay and how fast."""
 
     path: str
-    rate: float = 1.0
-    loop: bool = False
-    keys: list[str] = field(default_factory=list)  # zenoh key expressions; empty: every key
-    start_offset_s: float = 0.0
-    remaps: list[tuple[str, str]] = field(default_factory=list)
+    rate: float = setting(1.0, "speed factor")
+    loop: bool = setting(False, "start again at the end, until stopped")
+    keys: list[str] = setting(  # zenoh key expressions; empty: every key
+        default_factory=list, help="only keys matching this zenoh key expression",
+        metavar="EXPR", show="every key")
+    start_offset_s: float = setting(0.0, "skip the first S seconds of the recording",
+                                    name="start-offset", metavar="S")
+    remaps: list[tuple[str, str]] = setting(
+        default_factory=list, help="publish keys under prefix OLD under NEW instead, e.g. "
+        "slipgrip/rig0=slipgrip/sim1", name="remap", metavar="OLD=NEW",
+        convert=lambda texts: [parse_remap(text) for text in texts])
     prefetch_s: float = 2.0  # how far ahead of the publisher the reader decompresses
-    allow_commands: bool = False  # replay motor/current_cmd too (drives a real motor!)
+    allow_commands: bool = setting(  # drives a real motor!
+        False, "replay motor/current_cmd too (left out by default: it drives a real motor)")
 
     def __post_init__(self) -> None:
         if not 1e-3 <= self.rate <= 1e4:
@@ -385,24 +393,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Publish a recording's messages on their keys with their original timing.",
     )
     parser.add_argument("file", help="recording (MCAP)")
-    parser.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1)")
-    parser.add_argument("--loop", action="store_true", help="start again at the end, until stopped")
-    parser.add_argument(
-        "--keys", action="append", default=[], metavar="EXPR",
-        help="only keys matching this zenoh key expression (repeatable; default every key)",
-    )
-    parser.add_argument(
-        "--start-offset", type=float, default=0.0, metavar="S",
-        help="skip the first S seconds of the recording",
-    )
-    parser.add_argument(
-        "--allow-commands", action="store_true",
-        help="replay motor/current_cmd too (left out by default: it drives a real motor)",
-    )
-    parser.add_argument(
-        "--remap", action="append", default=[], metavar="OLD=NEW",
-        help="publish keys under prefix OLD under NEW instead, e.g. slipgrip/rig0=slipgrip/sim1",
-    )
+    add_args(parser, ReplaySettings)
     return parser
 
 
@@ -480,11 +471,8 @@ def main(argv: list[str]) -> int:
     add_common_args(parser)
     args = parser.parse_args(argv)
     try:
-        remaps = [parse_remap(text) for text in args.remap]
-        settings = ReplaySettings(
-            path=str(recording_path(args.file)), rate=args.rate, loop=args.loop, keys=args.keys,
-            start_offset_s=args.start_offset, remaps=remaps, allow_commands=args.allow_commands,
-        )
+        settings = from_args(ReplaySettings, args, path=args.file)  # --remap checked first
+        settings.path = str(recording_path(settings.path))
         for expr in settings.keys:
             key_filter(expr)  # a malformed expression fails here, not on the thread
     except RecordingError as err:

@@ -89,3 +89,26 @@ def test_a_bad_file_value_is_named(table: dict[str, object], match: str) -> None
     with pytest.raises(ConfigError, match=match):
         from_args(Demo, _parse([]), {"demo": table}, section="demo")
     from_args(Demo, _parse([]), {"demo": {"wait": 5}}, section="demo", strict=False)
+
+
+@dataclass(frozen=True)
+class Lists:
+    endpoints: list[str] = setting(default_factory=lambda: ["tcp/127.0.0.1:7447"],
+                                   help="an endpoint", name="endpoint", metavar="E")
+    ports: list[int] = setting(default_factory=list, help="a port")
+
+
+def test_a_list_is_a_repeatable_flag_that_replaces_its_default() -> None:
+    parser = argparse.ArgumentParser()
+    add_args(parser, Lists)
+    help_text = " ".join(parser.format_help().split())
+    assert "an endpoint (repeatable; default tcp/127.0.0.1:7447)" in help_text
+    assert flag_defaults(parser) == {"--endpoint": "tcp/127.0.0.1:7447", "--ports": "none"}
+    assert from_args(Lists, parser.parse_args([])) == Lists()
+    args = parser.parse_args(["--endpoint", "tcp/127.0.0.1:1", "--ports", "7", "--endpoint", "x"])
+    assert (args.endpoint, args.ports) == (["tcp/127.0.0.1:1", "x"], [7])
+    assert from_args(Lists, args) == Lists(endpoints=["tcp/127.0.0.1:1", "x"], ports=[7])
+    assert parser.get_default("endpoint") == ["tcp/127.0.0.1:7447"]  # the default not mutated
+    assert from_args(Lists, parser.parse_args([]), {"l": {"ports": [1, "2"]}}, section="l").ports == [1, 2]
+    with pytest.raises(ConfigError, match="ports = 3: must be a list"):
+        from_args(Lists, parser.parse_args([]), {"l": {"ports": 3}}, section="l")
