@@ -23,6 +23,7 @@ from common.control import LAWS, ControlSettings
 from common.errors import ConfigError
 from common.history_estimation import SLIP_METHODS
 from common.physics import Finger
+from common.settings import add_args, from_args, setting
 from services.controller.service import DEFAULT_GAIN, ControllerSettings
 from services.sim.world import CONTACT_MODELS, LoadProfile, RigModel
 
@@ -58,6 +59,37 @@ class Scenario:
     @property
     def phi_target(self) -> float:
         return self.controller.control.phi_target
+
+
+_FILE = "the scenario's"
+
+
+@dataclass(frozen=True)
+class ScenarioOverrides:
+    """The command line's overrides of a scenario file; None: the file's value."""
+
+    mu: float | None = setting(None, "friction coefficient of the simulated contact", show=_FILE)
+    contact_model: str | None = setting(
+        None, "the simulated contact: cattaneo (monotonic, the paper's) or memory "
+        "(Mindlin-Deresiewicz history by a spring row); the file's [rig] contact_model",
+        choices=CONTACT_MODELS, show=_FILE)
+    load_profile: str | None = setting(
+        None, "tangential load, seconds:newtons, linear between points; @FILE: read from FILE "
+        "(points separated by commas or newlines)", metavar='"t:f,..."', show=_FILE)
+    law: str | None = setting(None, "grip law", choices=LAWS, show=_FILE)
+    gain: float | None = setting(None, "k_d of the law", show="the scenario's, or the law's "
+                                 "default when --law changes the law")
+    duration: float | None = setting(None, "seconds", show=_FILE)
+    seed: int | None = setting(None, "noise seed", show=_FILE)
+    reflex_gain: float | None = setting(None, "gross-slip reflex gain (0: off)", show=_FILE)
+    slip_method: str | None = setting(
+        None, "the estimator's: history (mu fitted over the contact's history) or inversion "
+        "(each frame alone, the paper's); the file's [estimator] slip_method",
+        choices=SLIP_METHODS, show="the scenario's, else history")
+    rig_youngs_modulus_pa: float | None = setting(
+        None, "the simulated finger's true E (the estimator keeps its nominal one)", show=_FILE)
+    estimator_youngs_modulus_pa: float | None = setting(
+        None, "the E the estimator assumes (e.g. from `slipgrip calibrate compliance`)", show=_FILE)
 
 
 def sine_profile(
@@ -113,20 +145,20 @@ def load_scenario(name_or_file: str, overrides: argparse.Namespace | None = None
         doc = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"scenario {path}: not valid TOML: {err}") from err
-    o = vars(overrides) if overrides is not None else {}
+    o = from_args(ScenarioOverrides, overrides)
     rig_t, load_t, cam_t, ctl_t, est_t = (
         _table(doc, n) for n in ("rig", "load", "camera", "controller", "estimator")
     )
     nominal = Finger()
     true_finger = Finger(
-        youngs_modulus_pa=float(o.get("rig_youngs_modulus_pa") or rig_t.get("youngs_modulus_pa", nominal.youngs_modulus_pa)),
+        youngs_modulus_pa=float(o.rig_youngs_modulus_pa or rig_t.get("youngs_modulus_pa", nominal.youngs_modulus_pa)),
         poisson_ratio=float(rig_t.get("poisson_ratio", nominal.poisson_ratio)),
         radius_m=float(rig_t.get("finger_radius_m", nominal.radius_m)),
     )
-    mu = float(o.get("mu") or rig_t.get("mu", 0.3))
-    contact_model = str(o.get("contact_model") or rig_t.get("contact_model", "cattaneo"))
+    mu = float(o.mu or rig_t.get("mu", 0.3))
+    contact_model = str(o.contact_model or rig_t.get("contact_model", "cattaneo"))
     model = RigModel(finger=true_finger, mu=mu, mu_kinetic=rig_t.get("mu_kinetic"), contact_model=contact_model)
-    profile_text = o.get("load_profile") or load_t.get("profile")
+    profile_text = o.load_profile or load_t.get("profile")
     if profile_text:
         load = LoadProfile.parse(str(profile_text))
     elif "sine_amplitude_n" in load_t:
@@ -146,12 +178,12 @@ def load_scenario(name_or_file: str, overrides: argparse.Namespace | None = None
         noise_std=float(cam_t.get("noise_std", 2.0)),
         blur_px=float(cam_t.get("blur_px", 0.8)),
     )
-    law = o.get("law") or ctl_t.get("law", "paper")
+    law = o.law or ctl_t.get("law", "paper")
     if law not in LAWS:
         raise ConfigError(f"law = {law!r}: must be one of {', '.join(LAWS)}")
-    if o.get("gain") is not None:
-        gain = float(o["gain"])
-    elif o.get("law") and o["law"] != ctl_t.get("law"):
+    if o.gain is not None:
+        gain = float(o.gain)
+    elif o.law and o.law != ctl_t.get("law"):
         gain = DEFAULT_GAIN[law]
     else:
         gain = float(ctl_t.get("gain", DEFAULT_GAIN[law]))
@@ -165,7 +197,7 @@ def load_scenario(name_or_file: str, overrides: argparse.Namespace | None = None
         max_rate_n_per_s=float(ctl_t.get("max_rate_n_per_s", defaults.max_rate_n_per_s)),
     )
     initial = float(rig_t.get("initial_grip_force_n", 5.0))
-    reflex = o.get("reflex_gain")
+    reflex = o.reflex_gain
     controller = ControllerSettings(
         control=control,
         initial_grip_force_n=float(ctl_t.get("initial_grip_force_n", initial)),
@@ -175,19 +207,19 @@ def load_scenario(name_or_file: str, overrides: argparse.Namespace | None = None
         reflex_gain=float(reflex if reflex is not None else ctl_t.get("reflex_gain", 0.5)),
     )
     est_finger = Finger(
-        youngs_modulus_pa=float(o.get("estimator_youngs_modulus_pa") or est_t.get("youngs_modulus_pa", nominal.youngs_modulus_pa)),
+        youngs_modulus_pa=float(o.estimator_youngs_modulus_pa or est_t.get("youngs_modulus_pa", nominal.youngs_modulus_pa)),
         poisson_ratio=float(est_t.get("poisson_ratio", nominal.poisson_ratio)),
         radius_m=float(est_t.get("finger_radius_m", nominal.radius_m)),
     )
-    slip_method = str(o.get("slip_method") or est_t.get("slip_method", "history"))
+    slip_method = str(o.slip_method or est_t.get("slip_method", "history"))
     if slip_method not in SLIP_METHODS:
         raise ConfigError(f"slip_method = {slip_method!r}: must be one of {', '.join(SLIP_METHODS)}")
     base_rig = RigSettings()
     estimator_rig = RigSettings(finger=est_finger, vision=replace(base_rig.vision, pixels_per_m=camera.pixels_per_m))
-    duration = float(o.get("duration") or doc.get("duration_s", 20.0))
+    duration = float(o.duration or doc.get("duration_s", 20.0))
     if not (math.isfinite(duration) and 0 < duration <= 3600):
         raise ConfigError(f"duration = {duration!r}: must be in (0, 3600] s")
-    seed = o.get("seed")
+    seed = o.seed
     return Scenario(
         name=Path(path.name).stem,
         description=str(doc.get("description", Path(path.name).stem)),
@@ -206,23 +238,4 @@ def load_scenario(name_or_file: str, overrides: argparse.Namespace | None = None
 
 def add_override_args(parser: argparse.ArgumentParser) -> None:
     """--mu, --contact-model, --load-profile, --law, --gain, --duration, --seed and the finger overrides."""
-    g = parser.add_argument_group("overrides of the scenario file")
-    g.add_argument("--mu", type=float, default=None, help="friction coefficient of the simulated contact")
-    g.add_argument("--contact-model", choices=CONTACT_MODELS, default=None,
-                   help="the simulated contact: cattaneo (monotonic, the paper's) or memory "
-                        "(Mindlin-Deresiewicz history by a spring row); the file's [rig] contact_model")
-    g.add_argument("--load-profile", default=None, metavar='"t:f,..."',
-                   help="tangential load, seconds:newtons, linear between points; @FILE: read "
-                        "from FILE (points separated by commas or newlines)")
-    g.add_argument("--law", choices=LAWS, default=None, help="grip law")
-    g.add_argument("--gain", type=float, default=None, help="k_d of the law")
-    g.add_argument("--duration", type=float, default=None, help="seconds")
-    g.add_argument("--seed", type=int, default=None, help="noise seed")
-    g.add_argument("--reflex-gain", type=float, default=None, help="gross-slip reflex gain (0: off)")
-    g.add_argument("--slip-method", choices=SLIP_METHODS, default=None,
-                   help="the estimator's: history (mu fitted over the contact's history) or inversion "
-                        "(each frame alone, the paper's); the file's [estimator] slip_method, else history")
-    g.add_argument("--rig-youngs-modulus-pa", type=float, default=None,
-                   help="the simulated finger's true E (the estimator keeps its nominal one)")
-    g.add_argument("--estimator-youngs-modulus-pa", type=float, default=None,
-                   help="the E the estimator assumes (e.g. from `slipgrip calibrate compliance`)")
+    add_args(parser, ScenarioOverrides, title="overrides of the scenario file")
