@@ -64,15 +64,14 @@ class ServiceStartError(SlipgripError, RuntimeError):
     tail of their logs."""
 
 
-#: the niceness ``slipgrip up`` and the real-time runner give the rig's processes (all
-#: but the recorder, see ``ProcessGroup.start``'s ``background``): the control chain's
-#: deadlines (the motor's command timeout, the drive's feedback, the force service's
-#: poll replies) are kept ahead of whatever else the machine runs. Without it, in the
-#: 30-minute soak at a load average of 12-14 from other work on 2 cores, the force
-#: service missed its poll replies and the motor its commands (docs/faults.md, "Priority")
+#: the niceness ``slipgrip up`` and the real-time runner give the rig's processes, all
+#: of them: the control chain's deadlines (the motor's command timeout, the drive's
+#: feedback, the force service's poll replies) and the recorder's intake are kept ahead
+#: of whatever else the machine runs. Without it, in the soak at a load average of
+#: 12-14 from other work on 2 cores, the force service missed its poll replies and the
+#: motor its commands; with the recorder left at 0, zenoh dropped messages on their
+#: way to it (docs/faults.md, "Priority")
 RIG_NICE = -10
-#: the services that run at niceness 0 under ``slipgrip up``: nothing waits on them
-BACKGROUND_SERVICES = frozenset({"recorder"})
 
 
 @dataclass
@@ -294,8 +293,9 @@ class ProcessGroup:
     ) -> subprocess.Popen[bytes]:
         """Run ``sys.executable -m MODULE *ARGS --rig RIG --connect ROUTER`` with its
         stdout and stderr in ``log_dir/NAME.log``; returns the Popen at once. It runs
-        at the group's ``nice``, or at 0 with ``background`` (a process whose delays
-        nothing waits on, such as the recorder, with its backlog).
+        at the group's ``nice``, or at 0 with ``background`` (a helper whose delays
+        nothing waits on; not the recorder: zenoh drops what a starved subscriber
+        does not take in time).
 
         ``zenoh=False`` leaves out ``--rig``/``--connect`` (for programs without
         zenoh, such as the CAN device simulators). The router is started first if it

@@ -33,7 +33,6 @@ from common.errors import ConfigError, SlipgripError
 from common.messages import SimTruth, decode
 from common.runtime import enable_stack_dumps, query
 from services.launcher.group import (
-    BACKGROUND_SERVICES,
     POLL_S,
     RIG_NICE,
     ROUTER,
@@ -79,7 +78,7 @@ def _build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-access-control", action="store_true",
                         help="no authentication and no access-control lists (docs/security.md)")
     parser.add_argument("--nice", type=_niceness, default=RIG_NICE, metavar="N",
-                        help="niceness of every process but the recorder (default %(default)s: ahead of "
+                        help="niceness of every process it starts (default %(default)s: ahead of "
                         "the machine's other work; needs CAP_SYS_NICE or RLIMIT_NICE, else they run "
                         "at normal priority with a warning; 0: off)")
     parser.add_argument("--list", action="store_true", help="print what would run, start nothing")
@@ -299,8 +298,7 @@ def main(argv: list[str] | None = None) -> int:
                 channels[s.can_channel] = server.channel
                 print(f"  {s.key:<12} CAN bus {server.channel}", flush=True)
             else:
-                group.start(s.name, s.module, _substitute(s.args, channels),
-                            background=s.name in BACKGROUND_SERVICES)
+                group.start(s.name, s.module, _substitute(s.args, channels))
         group.wait_alive([s.name for s in plan if s.role == "service"], args.timeout_s, on_alive=alive_line)
         if _held_sim(plan) is not None:
             _start_scenario(group, plan, args.timeout_s)

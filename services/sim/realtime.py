@@ -194,8 +194,7 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
             "--motor-can-interface", motor_bus.interface, "--motor-can-channel", motor_bus.channel,
         ])
         # a re-run replaces its own output (the default would write <name>.1.mcap)
-        group.start("recorder", "services.recorder", ["-o", str(out_mcap), "--if-exists", "overwrite"],
-                    background=True)
+        group.start("recorder", "services.recorder", ["-o", str(out_mcap), "--if-exists", "overwrite"])
         session = group.session
         subs = [
             session.declare_subscriber(keys.full_key(group.rig, keys.SIM_TRUTH), watch.on_truth),
