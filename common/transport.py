@@ -43,7 +43,12 @@ ROUTER_TRIM_TICKS = 25  # the router's malloc_trim every 25 x 0.2 s
 
 def add_common_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add ``--rig --mode --connect --listen --zenoh-config --config --log-level`` to
-    ``parser`` and return it."""
+    ``parser`` and return it.
+
+    Written by hand rather than derived by :mod:`common.settings`: no settings
+    dataclass holds these (``zenoh_config_from_args`` and ``run_service`` read the
+    namespace), each default is written once here, and every service's README
+    names them on one line, not in its flag table."""
     group = parser.add_argument_group("rig and transport")
     group.add_argument("--rig", default=DEFAULT_RIG, help="rig name, keys under slipgrip/<rig>/ (default %(default)s)")
     group.add_argument("--mode", choices=MODES, default="peer", help="zenoh mode (default %(default)s)")
