@@ -8,8 +8,9 @@ the command line, its help text and the config-file keys are derived from it.
 :func:`add_args` adds ``--max-wait-ms`` to a parser: the flag is the field's name
 with dashes, argparse's type comes from the annotation (``float``, ``int``, ``str``,
 ``Path``, ``X | None``; ``choices`` from a ``Literal``; a ``bool`` is a switch that
-flips the default; a ``list[X]`` is a repeatable flag, each one appending an ``X``), and the help ends with the default as :func:`shown_default`
-writes it, so no help string and no README table types a default again
+flips the default; a ``list[X]`` is a repeatable flag, each one adding an ``X``, the
+first one given replacing the default), and the help ends with the default as
+:func:`shown_default` writes it, so no help string and no README table types a default again
 (``tests/test_settings_docs.py`` checks the tables). :func:`from_args` builds the
 dataclass back from the parsed flags and a config file: the key of a setting is
 its field's name (``Flag.key`` keeps an older spelling), in the table its class
@@ -306,9 +307,8 @@ def add_args(parser: argparse.ArgumentParser, cls: type, *, title: str | None = 
         default = (defaults or {}).get(e.dest, e.cli_default)
         shown = shown_default(e, default if defaults and e.dest in defaults else MISSING)
         # a shown default in brackets says it all: "(required)"
-        text = f"{e.flag.help} {shown}" if shown.startswith("(") else f"{e.flag.help} (default {shown})"
-        if e.repeated:
-            text = text.replace(" (default ", " (repeatable; default ", 1)
+        said = f"repeatable; default {shown}" if e.repeated else f"default {shown}"
+        text = f"{e.flag.help} {shown}" if shown.startswith("(") else f"{e.flag.help} ({said})"
         kwargs: dict[str, Any] = {"default": default, "help": text.replace("%", "%%"),
                                   "action": _Appended if e.repeated else _Given}
         if e.switch:
