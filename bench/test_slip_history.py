@@ -52,9 +52,8 @@ def _run(tmp: Path, name: str, **overrides: object) -> _Figures:
 
     p = argparse.ArgumentParser()
     add_override_args(p)
-    args = p.parse_args([])
-    for k, v in overrides.items():
-        setattr(args, k, v)
+    # as flags: since 3dd6821 load_scenario reads only the flags the parser saw given
+    args = p.parse_args([a for k, v in overrides.items() for a in (f"--{k.replace('_', '-')}", str(v))])
     scn = load_scenario(name, args)
     tag = "-".join(f"{k}{v}" for k, v in overrides.items()).replace(":", "").replace(",", "_")
     out = tmp / f"{name}-{tag}.mcap"

@@ -22,10 +22,8 @@ from services.sim.scenario_config import add_override_args, load_scenario
 def _overrides(**values: object) -> argparse.Namespace:
     p = argparse.ArgumentParser()
     add_override_args(p)
-    args = p.parse_args([])
-    for k, v in values.items():
-        setattr(args, k, v)
-    return args
+    # as flags: since 3dd6821 load_scenario reads only the flags the parser saw given
+    return p.parse_args([a for k, v in values.items() for a in (f"--{k.replace('_', '-')}", str(v))])
 
 
 def _errors(mcap) -> tuple[np.ndarray, list[SimTruth]]:
