@@ -618,7 +618,9 @@ def test_a_refused_niceness_runs_the_process_at_normal_priority_and_says_so(
         proc = group.start("rig", SELF_MODULE, ["--threads"], zenoh=False)
         assert os.getpriority(os.PRIO_PROCESS, proc.pid) == 0
         group.start("rig2", SELF_MODULE, ["--threads"], zenoh=False)
-    warnings = [r.getMessage() for r in caplog.records if "niceness" in r.getMessage()]
+        wait_until(lambda: _threads_ready(group, "rig") and _threads_ready(group, "rig2"), 30,
+                   what="both programs up (a SIGINT before its handler would be lost)")
+    warnings = [r.getMessage() for r in caplog.records if " runs at niceness " in r.getMessage()]
     assert warnings == ["rig runs at niceness 0, not -5: raising a priority needs CAP_SYS_NICE or "
                         "RLIMIT_NICE (ulimit -e); on a loaded machine its watchdogs may trip "
                         '(docs/faults.md, "Priority"); --nice 0 silences this']  # once a group
