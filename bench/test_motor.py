@@ -77,16 +77,24 @@ def _rig(open_network: Callable[[], canopen.Network], **master_fields: object
         drive_net.disconnect()
 
 
-def _virtual() -> Callable[[], canopen.Network]:
-    channel = f"bench-{uuid.uuid4().hex[:8]}"
+def _networks(make_bus: Callable[[], can.BusABC]) -> Callable[[], canopen.Network]:
+    """A factory of connected canopen networks, each on a new bus from ``make_bus``."""
 
     def open_network() -> canopen.Network:
-        network = canopen.Network(can.Bus(interface="virtual", channel=channel))
+        network = canopen.Network(make_bus())
         network.NOTIFIER_CYCLE = 0.05
         network.connect()
         return network
 
     return open_network
+
+
+def _virtual_bus(channel: str) -> Callable[[], can.BusABC]:
+    return lambda: can.Bus(interface="virtual", channel=channel)
+
+
+def _virtual() -> Callable[[], canopen.Network]:
+    return _networks(_virtual_bus(f"bench-{uuid.uuid4().hex[:8]}"))
 
 
 def test_start_and_command_latency() -> None:
@@ -205,13 +213,7 @@ def _jitter(open_network: Callable[[], canopen.Network], listen_bus: can.BusABC,
 
 def test_sync_jitter_virtual_bus() -> None:
     channel = f"bench-{uuid.uuid4().hex[:8]}"
-
-    def open_network() -> canopen.Network:
-        network = canopen.Network(can.Bus(interface="virtual", channel=channel))
-        network.NOTIFIER_CYCLE = 0.05
-        network.connect()
-        return network
-
+    open_network = _networks(_virtual_bus(channel))
     listen_bus = can.Bus(interface="virtual", channel=channel)
     try:
         print()
@@ -223,12 +225,7 @@ def test_sync_jitter_virtual_bus() -> None:
 def test_sync_jitter_loopback_server() -> None:
     with LoopbackCanServer() as server:
         listen_bus = open_bus(server.settings)
-
-        def open_network() -> canopen.Network:
-            network = canopen.Network(open_bus(server.settings))
-            network.NOTIFIER_CYCLE = 0.05
-            network.connect()
-            return network
+        open_network = _networks(lambda: open_bus(server.settings))
 
         try:
             print()
@@ -269,13 +266,7 @@ def test_cyclic_traffic_100hz_virtual_bus() -> None:
     threads are not counted: they exist before the master's network is opened)."""
     rate_hz = 100.0
     channel = f"bench-{uuid.uuid4().hex[:8]}"
-
-    def open_network() -> canopen.Network:
-        network = canopen.Network(can.Bus(interface="virtual", channel=channel))
-        network.NOTIFIER_CYCLE = 0.05
-        network.connect()
-        return network
-
+    open_network = _networks(_virtual_bus(channel))
     listen_bus = can.Bus(interface="virtual", channel=channel)
     listener = _FrameStamps()
     notifier = can.Notifier(listen_bus, [listener], timeout=0.05)
