@@ -23,6 +23,7 @@ import time
 import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from typing import Any
 
 import can
 import canopen
@@ -62,12 +63,12 @@ def _wait(cond: Callable[[], object], timeout_s: float, poll_s: float = 0.0002) 
 
 
 @contextmanager
-def _rig(open_network: Callable[[], canopen.Network], **master_fields: object
+def _rig(open_network: Callable[[], canopen.Network], **master_fields: Any
          ) -> Iterator[tuple[SimulatedEpos4, Epos4Master]]:
     drive_net, master_net = open_network(), open_network()
     drive = SimulatedEpos4(drive_net, SimulatedDriveConfig())
     drive.start()
-    master = Epos4Master(master_net, MasterConfig(max_current_a=2.0, **master_fields))  # type: ignore[arg-type]
+    master = Epos4Master(master_net, MasterConfig(max_current_a=2.0, **master_fields))
     try:
         yield drive, master
     finally:
@@ -110,9 +111,13 @@ def test_start_and_command_latency() -> None:
         master.start()
         for i in range(60):
             current = 0.5 + 0.5 * (i % 2)
+
+            def reached(c: float = current) -> bool:  # a def: mypy infers no lambda with a default
+                return abs(drive.target_current_a - c) < 0.01
+
             t0 = time.monotonic()
             master.set_current(current)
-            t1 = _wait(lambda c=current: abs(drive.target_current_a - c) < 0.01, 2.0)  # type: ignore[misc]
+            t1 = _wait(reached, 2.0)
             latencies.append(t1 - t0)
             time.sleep(0.003 * (i % 5))  # spread the phase against the SYNC
     print(f"set_current -> drive target current (RPDO + SYNC, period 10 ms): "

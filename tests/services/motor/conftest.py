@@ -9,6 +9,7 @@ from __future__ import annotations
 import threading
 import uuid
 from collections.abc import Callable, Iterator
+from typing import Any
 
 import can
 import canopen
@@ -89,9 +90,9 @@ def make_master(networks: Callable[[], canopen.Network]) -> Iterator[Callable[..
     """Factory ``make_master(**MasterConfig fields)`` of masters (not started); closed after."""
     masters: list[Epos4Master] = []
 
-    def make(**fields: object) -> Epos4Master:
+    def make(**fields: Any) -> Epos4Master:
         fields.setdefault("max_current_a", 2.0)
-        master = Epos4Master(networks(), MasterConfig(**fields))  # type: ignore[arg-type]
+        master = Epos4Master(networks(), MasterConfig(**fields))
         masters.append(master)
         return master
 

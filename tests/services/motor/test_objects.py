@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from canopen.objectdictionary import ODRecord
+from canopen.objectdictionary import ObjectDictionary, ODArray, ODRecord, ODVariable
 from canopen.profiles.p402 import State402
 
 from services.motor import objects as obj
@@ -54,17 +54,27 @@ def test_object_numbers_of_the_epos4() -> None:
     assert obj.Mode.CYCLIC_SYNC_TORQUE == 10
 
 
+def _default(od: ObjectDictionary, index: int, sub: int | None = None) -> int:
+    """The default of an integer object (``sub`` of a record or an array)."""
+    entry = od[index]
+    if sub is not None:
+        assert isinstance(entry, ODRecord | ODArray), hex(index)
+        entry = entry[sub]
+    assert isinstance(entry, ODVariable) and isinstance(entry.default, int), (hex(index), sub)
+    return entry.default
+
+
 def test_dictionary_from_the_eds_has_node_relative_cob_ids() -> None:
     od = build_object_dictionary(5)
     assert od.node_id == 5
     assert isinstance(od[0x1800], ODRecord)
-    assert od[0x1800][1].default == 0x185
-    assert od[0x1401][1].default == (0x305 | obj.PDO_DISABLED)
-    assert od[obj.COB_ID_EMCY].default == 0x85
-    assert od[obj.DEVICE_TYPE].default == obj.DEVICE_TYPE_SERVO_402
-    assert od[obj.SUPPORTED_DRIVE_MODES].default & (1 << 9)  # CST
-    assert od[obj.INTERPOLATION_TIME_PERIOD][obj.INTERPOLATION_TIME_INDEX_SUB].default == -3
-    assert od[obj.ABORT_CONNECTION_OPTION_CODE].default == obj.DEFAULT_ABORT_CONNECTION_OPTION
+    assert _default(od, 0x1800, 1) == 0x185
+    assert _default(od, 0x1401, 1) == (0x305 | obj.PDO_DISABLED)
+    assert _default(od, obj.COB_ID_EMCY) == 0x85
+    assert _default(od, obj.DEVICE_TYPE) == obj.DEVICE_TYPE_SERVO_402
+    assert _default(od, obj.SUPPORTED_DRIVE_MODES) & (1 << 9)  # CST
+    assert _default(od, obj.INTERPOLATION_TIME_PERIOD, obj.INTERPOLATION_TIME_INDEX_SUB) == -3
+    assert _default(od, obj.ABORT_CONNECTION_OPTION_CODE) == obj.DEFAULT_ABORT_CONNECTION_OPTION
     # each call parses anew: the simulator changes its own defaults
     assert build_object_dictionary(5) is not od
 

@@ -18,7 +18,7 @@ from common.messages import CurrentCommand, Estop, MotorState, decode, encode
 from services.motor import objects as obj
 from services.motor.master import Epos4Master, MasterConfig
 from services.motor.simulated import SimulatedDriveConfig, SimulatedEpos4
-from tests.conftest import ProcessManager, wait_until
+from tests.conftest import ProcessManager, ServiceProcess, wait_until
 
 
 @pytest.fixture
@@ -117,12 +117,12 @@ class CurrentProbe:
         return self.samples
 
 
-def _command_until_held(motor: object, session: zenoh.Session, rig: str,
+def _command_until_held(motor: ServiceProcess, session: zenoh.Session, rig: str,
                         drive: SimulatedEpos4, current_a: float) -> None:
     key = keys.full_key(rig, keys.CURRENT_CMD)
 
     def held() -> bool:
-        assert motor.alive, motor.output()  # type: ignore[attr-defined]
+        assert motor.alive, motor.output()
         msg = CurrentCommand(stamp_ns=time.time_ns(), current_a=current_a, grip_force_n=2.0,
                              cause_stamp_ns=time.time_ns())
         session.put(key, encode(msg))

@@ -123,7 +123,8 @@ def test_timeout_hold_keeps_the_last_current(start_motor: StartMotor, peer: Peer
     wait_until(lambda: service._timed_out, 3.0, what="timeout detected")
     time.sleep(0.1)  # one more timeout length: the current must still be there
     assert drive.target_current_a == pytest.approx(1.0, abs=0.005)
-    assert peer.last_state() is not None and peer.last_state().enabled  # type: ignore[union-attr]
+    state = peer.last_state()
+    assert state is not None and state.enabled
 
 
 def test_timeout_release_goes_to_zero_amps(start_motor: StartMotor, peer: Peer,
