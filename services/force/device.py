@@ -29,6 +29,9 @@ from services.force.protocol import Calibration, FirmwareVersion, ProtocolError
 
 T = TypeVar("T")
 
+#: frames already queued that a request still reads after its deadline
+LATE_READS = 64
+
 log = logging.getLogger(__name__)
 
 #: A frame timestamp further than this in the past (s) is not CLOCK_REALTIME-based.
@@ -175,9 +178,21 @@ class NetCanOemSensor:
         expected = command.reply_opcodes
         replies: list[can.Message] = []
         deadline = time.monotonic() + timeout
+        late_reads = 0
         while len(replies) < len(expected):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
+                late_reads += 1
+            try:
+                # past the deadline, still take a reply that is already queued: one that
+                # came in time to a process descheduled meanwhile is not a miss (at most
+                # LATE_READS frames, so a busy bus cannot hold the poll past it)
+                msg = self._bus.recv(max(remaining, 0.0)) if late_reads <= LATE_READS else None
+            except Exception as err:  # any backend's failure (CanError, OSError, WebsocketClosed)
+                raise DeviceError(f"F/T sensor: receive failed: {err!r}") from err
+            if msg is None:
+                if remaining > 0:
+                    continue
                 self.counters.timeouts += 1
                 raise DeviceTimeoutError(
                     f"F/T sensor (base ID {self.base_id:#x}): {command.name}: "
@@ -185,12 +200,6 @@ class NetCanOemSensor:
                     "check the base ID (--base-id; factory 0x20), the bus bit rate "
                     "(factory 250 kbit/s) and the wiring"
                 )
-            try:
-                msg = self._bus.recv(remaining)
-            except Exception as err:  # any backend's failure (CanError, OSError, WebsocketClosed)
-                raise DeviceError(f"F/T sensor: receive failed: {err!r}") from err
-            if msg is None:
-                continue
             if (
                 msg.is_error_frame
                 or msg.is_extended_id

@@ -146,6 +146,32 @@ def test_missing_reply_times_out_and_is_counted(
     assert len(sensor.read_gauges().gauges) == 6  # the driver recovers
 
 
+def test_a_reply_queued_in_time_counts_though_it_is_read_after_the_deadline(
+    bus_pair: tuple[can.BusABC, can.BusABC], sensor: NetCanOemSensor, board: SimulatedNetCanOem,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The poller descheduled between the two replies of a gauge read (a loaded
+    machine): the second waits in the queue past the timeout; it is the answer, not a
+    miss (before: a timeout, and the reply counted as a stray by the next request)."""
+    sensor.connect()
+    driver = bus_pair[0]
+    recv = driver.recv
+    stalls = []
+
+    def recv_then_stall(timeout: float | None = None) -> can.Message | None:
+        msg = recv(timeout)
+        if msg is not None and not stalls:
+            wait_until(lambda: driver.queue.qsize() >= 1, 2.0, what="the second reply queued")
+            stalls.append(msg)
+            time.sleep(0.03)  # past the 10 ms timeout, the second reply already there
+        return msg
+
+    monkeypatch.setattr(driver, "recv", recv_then_stall)
+    sensor.timeout_s = 0.01
+    assert len(sensor.read_gauges().gauges) == 6
+    assert stalls and sensor.counters.timeouts == 0 and sensor.counters.unexpected_frames == 0
+
+
 def test_late_reply_is_not_taken_for_the_next_one(
     bus_pair: tuple[can.BusABC, can.BusABC], sensor: NetCanOemSensor, board: SimulatedNetCanOem
 ) -> None:
