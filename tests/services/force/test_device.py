@@ -9,6 +9,7 @@ from collections.abc import Iterator
 import can
 import numpy as np
 import pytest
+from can.interfaces.virtual import VirtualBus
 
 from common.canbus import CanSettings, open_bus
 from common.errors import DeviceFaultError, DeviceTimeoutError
@@ -155,8 +156,9 @@ def test_a_reply_queued_in_time_counts_though_it_is_read_after_the_deadline(
     miss (before: a timeout, and the reply counted as a stray by the next request)."""
     sensor.connect()
     driver = bus_pair[0]
+    assert isinstance(driver, VirtualBus)  # its queue is what the board's replies wait in
     recv = driver.recv
-    stalls = []
+    stalls: list[can.Message] = []
 
     def recv_then_stall(timeout: float | None = None) -> can.Message | None:
         msg = recv(timeout)
