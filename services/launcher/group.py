@@ -84,7 +84,7 @@ class _Entry:
     module: str = ""
     argv: tuple[str, ...] = ()
     env: dict[str, str] | None = None
-    #: its niceness (``ProcessGroup``'s ``nice``, 0 for a background process)
+    #: its niceness (``ProcessGroup``'s ``nice``)
     nice: int = 0
 
 
@@ -289,13 +289,11 @@ class ProcessGroup:
         zenoh: bool = True,
         env: dict[str, str] | None = None,
         identity: str | None = None,
-        background: bool = False,
     ) -> subprocess.Popen[bytes]:
         """Run ``sys.executable -m MODULE *ARGS --rig RIG --connect ROUTER`` with its
         stdout and stderr in ``log_dir/NAME.log``; returns the Popen at once. It runs
-        at the group's ``nice``, or at 0 with ``background`` (a helper whose delays
-        nothing waits on; not the recorder: zenoh drops what a starved subscriber
-        does not take in time).
+        at the group's ``nice`` (the recorder too: zenoh drops what a starved
+        subscriber does not take in time).
 
         ``zenoh=False`` leaves out ``--rig``/``--connect`` (for programs without
         zenoh, such as the CAN device simulators). The router is started first if it
@@ -310,7 +308,7 @@ class ProcessGroup:
             argv += ["--rig", self.rig, "--connect", router]
             if self.credentials is not None:
                 argv += [*self._credential_args(), "--zenoh-user", identity or name]
-        proc = self._spawn(name, module, argv, env, nice=0 if background else self.nice)
+        proc = self._spawn(name, module, argv, env, nice=self.nice)
         log.info("started %s: %s (pid %s)", name, " ".join([module, *argv]), proc.pid)
         return proc
 

@@ -592,12 +592,9 @@ def _threads_ready(group: ProcessGroup, name: str) -> bool:
 def test_the_group_runs_its_processes_and_their_threads_at_its_niceness(tmp_path: Path) -> None:
     with ProcessGroup(log_dir=tmp_path, nice=-7) as group:
         group.start("rig", SELF_MODULE, ["--threads"], zenoh=False)
-        group.start("quiet", SELF_MODULE, ["--threads"], zenoh=False, background=True)
-        wait_until(lambda: _threads_ready(group, "rig") and _threads_ready(group, "quiet"), 30,
-                   what="both programs' threads")
+        wait_until(lambda: _threads_ready(group, "rig"), 30, what="the program's threads")
         rig = _thread_niceness(group.process("rig").pid)
         assert len(rig) >= 2 and set(rig.values()) == {-7}, rig  # threads it started too
-        assert set(_thread_niceness(group.process("quiet").pid).values()) == {0}
         group.process("rig").kill()
         group.process("rig").wait()
         group.restart("rig", "test")
