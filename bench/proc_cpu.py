@@ -2,12 +2,15 @@
 
 ``CpuSampler(roots)`` samples, every ``period_s`` on a thread, the user + system CPU
 time of each root pid and every descendant (by name: the process's argv, see
-``_name``). ``between(t0_ns, t1_ns)`` is the CPU each name spent between the two
+``process_name``). ``between(t0_ns, t1_ns)`` is the CPU each name spent between the two
 CLOCK_REALTIME instants, from the samples nearest inside the window: a benchmark
 takes the window of its steady state (after warm-up, before the end), so start-up
 and shut-down are left out alike for every chain measured this way. A process that
 exits inside the window loses its CPU since its last sample: the window should end
 before the processes stop. Resolution: the kernel's clock tick (10 ms at 100 Hz).
+
+The /proc readers here (``read_stat``, ``read_cmdline``, ``process_name``,
+``descendants``) are also what ``bench/test_cpu.py`` accounts a whole run with.
 """
 
 from __future__ import annotations
@@ -17,32 +20,59 @@ import os
 import threading
 import time
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 
 TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 
 
-def _stat(pid: int) -> tuple[int, float] | None:
-    """(parent pid, utime + stime in s) of ``pid``, None once it is gone."""
+@dataclass(frozen=True)
+class Stat:
+    """What this module reads of ``/proc/<pid>/stat`` (proc(5): fields 4, 14, 15, 22)."""
+
+    ppid: int
+    user_s: float
+    system_s: float
+    start_ticks: int  # since boot: with the pid, names one process (pids are reused)
+
+    @property
+    def cpu_s(self) -> float:
+        return self.user_s + self.system_s
+
+
+def read_stat(pid: int) -> Stat | None:
+    """``pid``'s stat, None once it is gone."""
     try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        text = Path(f"/proc/{pid}/stat").read_text()
     except OSError:
         return None
-    return int(fields[1]), (int(fields[11]) + int(fields[12])) * TICK_S
+    # after the command's closing parenthesis: fields[0] is field 3 (state)
+    fields = text.rsplit(")", 1)[1].split()
+    return Stat(int(fields[1]), int(fields[11]) * TICK_S, int(fields[12]) * TICK_S, int(fields[19]))
 
 
-def _name(pid: int) -> str:
-    """A short name from argv: the module after ``-m`` (its last part), ``dora-ROLE``
-    for a bench/dora node, ``dora-run`` for dora's CLI, ``SCRIPT:ARG`` for a script
-    with an argument, else the program's base name."""
+def read_cmdline(pid: int) -> list[str]:
+    """``pid``'s argv, empty once it is gone (or for a kernel thread)."""
     try:
-        argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")
+        raw = Path(f"/proc/{pid}/cmdline").read_bytes()
     except OSError:
-        return str(pid)
-    argv = [a for a in argv if a]
+        return []
+    return [a for a in raw.decode(errors="replace").split("\0") if a]
+
+
+def process_name(argv: list[str]) -> str:
+    """A short name for a process from its argv: ``router`` for our zenoh router,
+    ``can-bus`` for a python-can-remote server, the module after ``-m`` (its last
+    part: ``force``, ``sim``), ``dora-ROLE`` for a bench/dora node, ``dora-run`` for
+    dora's CLI, ``controller`` for the publish probe run as the controller,
+    ``SCRIPT:ARG`` for a script with an argument, else the program's base name
+    (``-c`` for ``python -c``); ``?`` without an argv."""
+    if "can_remote" in argv:
+        return "can-bus"
     for i, arg in enumerate(argv):
         if arg == "-m" and i + 1 < len(argv):
-            return argv[i + 1].rsplit(".", 1)[-1] if argv[i + 1] != "services.controller" else "controller"
+            module = argv[i + 1]
+            return "router" if module == "common.transport" else module.rsplit(".", 1)[-1]
         if arg.endswith("nodes.py") and i + 1 < len(argv):
             return "dora-" + argv[i + 1]
         if arg.endswith("publish_probe.py") and "services.controller" in argv:
@@ -51,17 +81,26 @@ def _name(pid: int) -> str:
             return "dora-run"  # dora's CLI: the daemon of ``dora run``
         if arg.endswith(".py") and i + 1 < len(argv):
             return Path(arg).stem + ":" + argv[i + 1]
-    return Path(argv[0]).name if argv else str(pid)
+    if not argv:
+        return "?"
+    prog = Path(argv[0]).name
+    if prog.startswith("python") and len(argv) > 1:
+        prog = Path(argv[1]).name
+    return prog
 
 
-def descendants(roots: Iterable[int]) -> set[int]:
-    """``roots`` and every process below them."""
-    parent_of: dict[int, int] = {}
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            st = _stat(int(entry.name))
-            if st is not None:
-                parent_of[int(entry.name)] = st[0]
+def all_stats() -> dict[int, Stat]:
+    """The stat of every process now."""
+    stats: dict[int, Stat] = {}
+    for entry in os.scandir("/proc"):
+        if entry.name.isdigit() and (st := read_stat(int(entry.name))) is not None:
+            stats[int(entry.name)] = st
+    return stats
+
+
+def descendants(roots: Iterable[int], stats: dict[int, Stat] | None = None) -> set[int]:
+    """``roots`` and every process below them (in ``stats``, by default read now)."""
+    parent_of = {pid: st.ppid for pid, st in (all_stats() if stats is None else stats).items()}
     found = set(roots)
     grew = True
     while grew:
@@ -98,15 +137,15 @@ class CpuSampler:
         now = time.time_ns()
         cpu: dict[int, float] = {}
         for pid in descendants(roots):
-            st = _stat(pid)
+            st = read_stat(pid)
             if st is None:
                 continue
             # named again at every sample: a child seen between its fork and its exec
             # still has its parent's command line (a process gone meanwhile keeps its name)
-            name = _name(pid)
-            if name != str(pid) or pid not in self._names:
-                self._names[pid] = name
-            cpu[pid] = st[1]
+            argv = read_cmdline(pid)
+            if argv or pid not in self._names:
+                self._names[pid] = process_name(argv) if argv else str(pid)
+            cpu[pid] = st.cpu_s
         with self._lock:
             self._times.append(now)
             self._samples.append(cpu)

@@ -1,7 +1,7 @@
 """The demo's CPU budget (issue 16): CPU seconds of every process of ``slipgrip demo``.
 
 Runs ``slipgrip demo`` (as ``make demo`` does, its output in a temporary directory)
-and samples ``/proc/<pid>/stat`` (utime + stime) of every process of its tree
+and samples ``/proc/<pid>/stat`` (utime + stime, read by ``bench/proc_cpu.py``) of every process of its tree
 every ``SAMPLE_S`` until it exits: per process its CPU seconds, its share of one
 core over its own lifetime and over the whole run. The whole tree's total,
 start-up and shut-down included, is the kernel's own account of the demo and all
@@ -30,11 +30,12 @@ from typing import Any
 
 import pytest
 
+from bench.proc_cpu import all_stats, descendants, process_name, read_cmdline
+
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "bench" / "cpu-results.json"
 SAMPLE_S = 0.1
 TARGET_CORES = 0.8
-_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
 
 
 @dataclass
@@ -92,39 +93,6 @@ class TreeCpu:
         return doc
 
 
-def process_name(argv: list[str]) -> str:
-    """A short name for a process of the demo from its command line: ``router``,
-    ``can-bus``, the service's module (``force``, ``sim``), or the program."""
-    if "can_remote" in argv:
-        return "can-bus"
-    for i, arg in enumerate(argv):
-        if arg == "-m" and i + 1 < len(argv):
-            module = argv[i + 1]
-            return "router" if module == "common.transport" else module.rsplit(".", 1)[-1]
-    prog = Path(argv[0]).name if argv and argv[0] else "?"
-    if prog.startswith("python") and len(argv) > 1:
-        prog = Path(argv[1]).name
-    return prog
-
-
-def _stat(pid: int) -> tuple[int, int, int, int] | None:
-    """(ppid, utime ticks, stime ticks, start time ticks) of ``pid``, None once gone."""
-    try:
-        text = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    fields = text.rsplit(")", 1)[1].split()
-    # fields[0] is field 3 of proc(5) (state): ppid 4, utime 14, stime 15, starttime 22
-    return int(fields[1]), int(fields[11]), int(fields[12]), int(fields[19])
-
-
-def _cmdline(pid: int) -> list[str]:
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")[:-1]
-    except OSError:
-        return []
-
-
 def measure_tree(
     argv: list[str],
     *,
@@ -146,30 +114,18 @@ def measure_tree(
     status = 0
     while True:
         now = time.monotonic() - t0
-        stats: dict[int, tuple[int, int, int, int]] = {}
-        for entry in os.scandir("/proc"):
-            if entry.name.isdigit() and (s := _stat(int(entry.name))) is not None:
-                stats[int(entry.name)] = s
-        tree = {proc.pid}
-        grew = True
-        while grew:  # descendants: a pid whose parent is in the tree
-            grew = False
-            for pid, (ppid, *_rest) in stats.items():
-                if ppid in tree and pid not in tree:
-                    tree.add(pid)
-                    grew = True
-        for pid in tree:
-            if pid not in stats:
+        stats = all_stats()
+        for pid in descendants([proc.pid], stats):
+            if (st := stats.get(pid)) is None:
                 continue
-            _, utime, stime, start = stats[pid]
-            key = (pid, start)
+            key = (pid, st.start_ticks)
             record = seen.get(key)
             if record is None:
-                record = seen[key] = ProcessCpu(process_name(_cmdline(pid)), pid, 0.0, 0.0, 0.0, now, now)
+                name = process_name(read_cmdline(pid))
+                record = seen[key] = ProcessCpu(name, pid, 0.0, 0.0, 0.0, now, now)
             elif record.name in ("python", "python3", "?"):  # exec'd since: name it again
-                record.name = process_name(_cmdline(pid)) or record.name
-            record.user_s, record.system_s = utime * _TICK_S, stime * _TICK_S
-            record.cpu_s = record.user_s + record.system_s
+                record.name = process_name(read_cmdline(pid)) or record.name
+            record.user_s, record.system_s, record.cpu_s = st.user_s, st.system_s, st.cpu_s
             record.last_seen_s = now
         pid_done, status, rusage = os.wait4(proc.pid, os.WNOHANG)
         if pid_done == proc.pid:

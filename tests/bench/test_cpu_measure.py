@@ -7,7 +7,8 @@ from __future__ import annotations
 import json
 import sys
 
-from bench.test_cpu import format_table, measure_tree, process_name
+from bench.proc_cpu import process_name
+from bench.test_cpu import format_table, measure_tree
 
 # a parent that starts a child burning CPU until it has used 0.3 s, then waits for it
 _CHILD = "import time\nt = time.process_time()\nwhile time.process_time() - t < 0.3:\n    pass\n"
@@ -43,3 +44,6 @@ def test_process_names() -> None:
     assert process_name(["/v/bin/slipgrip", "demo"]) == "slipgrip"
     assert process_name(["/usr/bin/python3", "-c", "pass"]) == "-c"
     assert process_name([]) == "?"
+    assert process_name(["/v/bin/python", "bench/dora/nodes.py", "estimator"]) == "dora-estimator"
+    probe = ["/v/bin/python", "bench/test_pipeline_latency.py", "frames"]
+    assert process_name(probe) == "test_pipeline_latency:frames"
