@@ -4,7 +4,10 @@ Keys in: ``estimator/slip`` (SlipEstimate), ``force/wrench`` (Wrench),
 ``motor/state`` (MotorState, read at start-up only).
 Keys out: ``controller/grip`` (GripCommand), ``motor/current_cmd`` (CurrentCommand),
 one of each per slip estimate; the start-up grip every ``startup_period_s`` until
-the first estimate arrives.
+the first estimate arrives. Under the feed-forward law every valid wrench is a
+``CurrentCommand`` too (the force-rate path), and a ``GripCommand`` (a report: the
+``CurrentCommand`` carries the grip as well) at most once per ``GRIP_REPORT_PERIOD_NS``
+of the wrenches' stamps.
 
 Resuming: a controller that starts while the drive holds an object (it was
 restarted) must not command less than the drive holds. So it first waits for a
@@ -56,6 +59,13 @@ RESUME_TOLERANCE_N = 1e-6
 #: with nothing heard on the bus, the wait for motor/state ends this many resume waits
 #: after start-up (see ControllerService._resume_deadline)
 RESUME_WAIT_UNHEARD_FACTOR = 5
+#: a wrench-driven step (the feed-forward law, at the force rate: 500 Hz) reports its
+#: GripCommand at most once this often, on the wrenches' stamps; its CurrentCommand
+#: always goes out, so the force-rate path's latency and the loop are unchanged. The
+#: GripCommand is a report (recorder, plot, view): its grip is in the CurrentCommand
+#: too, and mu_hat, phi and phi_target change only on estimates, which are all reported.
+#: 10 ms: the drive takes a set-point once a SYNC (the motor's 100 Hz)
+GRIP_REPORT_PERIOD_NS = 10_000_000
 #: the controller's table in rig.toml
 SECTION = "controller"
 _LAW_GROUP = "control law"
@@ -136,6 +146,8 @@ class ControllerService:
         self.resumed_from: str | None = None
         self._started_ns = 0
         self._first_heard_ns: int | None = None  # the first wrench or estimate
+        #: the cause stamp of the last wrench-driven GripCommand (GRIP_REPORT_PERIOD_NS)
+        self._last_load_report_ns: int | None = None
 
     def attach(self, rt: Runtime) -> None:
         self.rt = rt
@@ -208,7 +220,11 @@ class ControllerService:
             return
         decision = self.core.on_load(math.hypot(msg.force_n[0], msg.force_n[1]), msg.stamp_ns)
         if decision is not None and self.estimates_seen > 0:
-            self._publish(decision, math.nan, msg.stamp_ns)
+            last = self._last_load_report_ns
+            report = last is None or not 0 <= msg.stamp_ns - last < GRIP_REPORT_PERIOD_NS
+            if report:
+                self._last_load_report_ns = msg.stamp_ns
+            self._publish(decision, math.nan, msg.stamp_ns, report=report)
 
     def on_startup_tick(self) -> None:
         """Command the start-up grip until the estimator speaks (nothing while
@@ -251,7 +267,8 @@ class ControllerService:
             log.debug("holding %.3f N: %s", decision.grip_force_n, decision.hold_reason)
         self._publish(decision, msg.phi, msg.stamp_ns)
 
-    def _publish(self, decision: Decision, phi: float, cause_stamp_ns: int) -> None:
+    def _publish(self, decision: Decision, phi: float, cause_stamp_ns: int, *, report: bool = True) -> None:
+        """The CurrentCommand of ``decision``, and its GripCommand if ``report``."""
         assert self.rt is not None
         s = self.settings.control
         # A command is "measured" when its cause was: stamp = the cause's stamp. The
@@ -265,6 +282,8 @@ class ControllerService:
                 cause_stamp_ns=cause_stamp_ns,
             ),
         )
+        if not report:
+            return
         self.rt.publish(
             keys.GRIP,
             GripCommand(
