@@ -39,6 +39,7 @@ from services.recorder.recorder import (
     MemoryTrace,
     Recorder,
     RecorderConfig,
+    pin_malloc_thresholds,
 )
 
 log = logging.getLogger("services.recorder")
@@ -183,6 +184,10 @@ def run(recorder: Recorder, rig: str, zconf: Any, *, duration_s: float | None = 
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     enable_stack_dumps()
+    # before zenoh's threads and the writer's first chunk: what the idle trim cannot
+    # reach (a thread arena's top) is never grown past 128 KiB
+    if not pin_malloc_thresholds():
+        log.debug("not glibc: malloc's thresholds left as they are")
     code = 0
     try:
         try:
