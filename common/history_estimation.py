@@ -21,6 +21,24 @@ refinement of the score in log mu, with a broad prior) gives
 and phi_std from the score's curvature, scaled up by sqrt(chi2 / n) when the
 residuals are larger than the noise says (the model and the data disagree).
 
+The memory family's load goes through a play (backlash) of half-width
+``PLAY_SIGMAS`` force noises before its springs see it (the noise: the larger of
+the caller's ``force_noise_n`` and the estimator's own, from the force samples'
+successive differences). Every down-up of the sensor's noise would otherwise be an
+unloading and a reloading, which Mindlin-Deresiewicz remembers: after such an
+excursion the bank's delta lies above the monotonic curve, a higher mu fits it,
+and the memory family, whose response to the noise is the flatter one, outscores
+the memoryless family on a contact without memory (the hold read mu 1.0-1.1 at a
+true 0.8; the demo's plateau, phi 0.2, a bias of -0.004 at the real-time board's
+4.7 mN: docs/experiments.md). While the load stands within the band, the play's
+output goes on along its leg to the mean of the samples (a grip changed under a
+standing load then acts on the load the contact carries). The output still lags
+the load by up to the half-width, so each frame's prediction is the committed
+state moved on to the frame's own measured load along the current leg: a probe on
+the bank's own curve where the load goes on in the leg's direction, its mirror
+image (the same curve, continued backwards) where it went back by less than the
+play. A load change of more than twice the half-width is a reversal as before.
+
 A template registered under a residual load f_l0 (radius a0) shows each
 candidate's displacement relative to the one it had then: the bank is loaded
 monotonically to (a0, f_l0) first, and each candidate's own delta0 is added back
@@ -32,13 +50,14 @@ Pure: numpy only, no I/O, no clocks (the caller passes the stamps).
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from common.errors import ConfigError
-from common.mdr import SpringRows, stiffness_ratio
+from common.mdr import EXTENT_RADII, SpringRows, stiffness_ratio
 from common.physics import Finger
 
 #: a chi2 per frame above this says the model does not fit: phi_std counts the frames as one
@@ -50,6 +69,23 @@ FAMILY_GAP_CHI2 = 2.0
 
 #: substeps at most between two frames (HistoryEstimator._advance)
 MAX_SUBSTEPS = 24
+
+#: half-width of the play (backlash) the memory family's load goes through, in
+#: one-sigma noises of the tangential force (``force_noise_n``): a load reversal
+#: counts once the load has come back by more than twice this. A Gaussian sample
+#: lies beyond 4 sigma on one side once in 31,600 (3.2e-5): at the force sensor's
+#: 500 Hz once a minute, so over the score's 20 s a standing load's noise turns the
+#: play's output less than once, where without it every sample is a reversal the
+#: memory model remembers. At 3 sigma it would be 0.7 times a second.
+PLAY_SIGMAS = 4.0
+
+#: the force samples whose successive differences give the estimator's own noise of
+#: the load (a second of the sensor's 500 Hz): the play's sigma is the larger of it
+#: and the caller's ``force_noise_n``
+NOISE_WINDOW = 500
+
+#: median |x[i+1] - x[i]| of white Gaussian samples, in their sigma: sqrt(2) * 0.6745
+_MEDIAN_ABS_DIFF = math.sqrt(2.0) * 0.674490
 
 #: how the estimator may estimate phi: from the contact's history (this module) or by
 #: the per-frame inversion of common.estimation (the paper's)
@@ -154,6 +190,10 @@ class HistoryEstimator:
         self._ecc0 = np.zeros((len(FAMILIES), s.candidates))  # each candidate's template eccentricity
         self.registered = False
         self._last_state: tuple[float, float] | None = None  # (a, f_l) of the last step
+        self._leg = 1.0  # the direction the play's output last moved in (+1 loading, -1 unloading)
+        self._within = (0, 0.0)  # load samples since the play's output was last pushed: count, sum
+        self._diffs: deque[float] = deque(maxlen=NOISE_WINDOW)  # |successive differences| of the load
+        self._last_sample: float | None = None  # the last force sample of the last path
         self._mu_ref = self.settings.prior_mu  # the last fit's mu, for the noise model
         self._sensitivity = 0.0  # the largest d ln(delta) / d ln(mu) lately (forgotten as the score)
 
@@ -173,6 +213,8 @@ class HistoryEstimator:
         delta0 = np.stack([self.rows.step(a0, load_n), self._cattaneo(a0, load_n)])
         self._ecc0 = eccentricity_of_offset_v(delta0 / a0) if a0 > 0 else np.zeros_like(delta0)
         self._last_state = (a0, load_n)
+        self._leg = -1.0 if load_n < 0 else 1.0
+        self._within = (0, 0.0)
         self.score[:] = 0.0
         self.weight = 0.0
         self._sensitivity = 0.0
@@ -186,41 +228,120 @@ class HistoryEstimator:
         rows.step(contact_radius_m, load_n)
         self.rows = rows
         self._last_state = (contact_radius_m, load_n)
+        self._leg = -1.0 if load_n < 0 else 1.0
+        self._within = (0, 0.0)
 
     def _advance(self, contact_radius_m: float, load_n: float,
-                 path: Sequence[tuple[float, float]] | None) -> np.ndarray:
-        """Take the memory family from the last frame's (a, f_l) to this one's through
-        ``path``, the (a, f_l) points measured between them (the force sensor's samples,
-        with a from the normal force), or the straight line when there is none: a grip
-        and a load that rise together between two frames leave another state than the
-        grip first, then the load (springs that enter the contact late carry less), by
-        several per cent of delta over a 0.5 s step at 25 fps. A point is stepped through
-        where a moved 0.2 % or f_l 1 % since the last one kept, at most ``MAX_SUBSTEPS``
-        (evenly thinned); a frame after which little moved costs one step."""
+                 path: Sequence[tuple[float, float]] | None, play_n: float) -> None:
+        """Take the memory family from the last frame's committed (a, f_l) to this one's
+        through ``path``, the (a, f_l) points measured between them (the force sensor's
+        samples, with a from the normal force), or the straight line when there is none:
+        a grip and a load that rise together between two frames leave another state
+        than the grip first, then the load (springs that enter the contact late carry
+        less), by several per cent of delta over a 0.5 s step at 25 fps.
+
+        The load goes through the play of half-width ``play_n`` first (the module
+        docstring): its output moves only where the load leaves the band f +- play_n,
+        and the springs see that output; between pushes it goes on along the leg to
+        the load's mean. A point is stepped through where a moved
+        0.2 % or the play's output 1 % since the last one kept, at most
+        ``MAX_SUBSTEPS`` (evenly thinned); a frame after which little moved costs one
+        step. The committed state is the play's output at this frame's a."""
         prev = self._last_state
-        self._last_state = (contact_radius_m, load_n)
         if prev is None:
-            return self.rows.step(contact_radius_m, load_n).copy()
-        a0, f0 = prev
+            self._last_state = (contact_radius_m, load_n)
+            self.rows.step(contact_radius_m, load_n)
+            return
+        a0, y = prev
         if path:
             points = [*path, (contact_radius_m, load_n)]
         else:
-            da, df = contact_radius_m - a0, load_n - f0
+            da, df = contact_radius_m - a0, load_n - y
             n = 1 + int(max(abs(da) / (0.002 * max(contact_radius_m, 1e-9)),
-                            abs(df) / (0.01 * max(abs(load_n), abs(f0), 0.05))))
+                            abs(df) / (0.01 * max(abs(load_n), abs(y), 0.05))))
             n = min(n, MAX_SUBSTEPS)
-            points = [(a0 + da * i / n, f0 + df * i / n) for i in range(1, n + 1)]
+            points = [(a0 + da * i / n, y + df * i / n) for i in range(1, n + 1)]
+        played: list[tuple[float, float]] = []
+        count, total = self._within
+        sigma = play_n / PLAY_SIGMAS
+        for a, f in points:
+            if f > y + play_n:
+                y, self._leg, count, total = f - play_n, 1.0, 0, 0.0
+            elif f < y - play_n:
+                y, self._leg, count, total = f + play_n, -1.0, 0, 0.0
+            else:
+                # Within the band the load stands (or creeps): the output lags it by up
+                # to the half-width, and a grip that changes meanwhile would act on a
+                # contact carrying the wrong load (several per cent of phi on the
+                # grip-cycle's memorised state). It goes on along the leg to the mean
+                # of the samples since it was last pushed, less two sigmas of that
+                # mean (so a lucky few samples do not carry it past the load: it
+                # cannot come back without a reversal).
+                count, total = count + 1, total + f
+                bound = total / count - self._leg * 2.0 * sigma / math.sqrt(count)
+                if (bound - y) * self._leg > 0:
+                    y = bound
+            played.append((a, y))
+        self._within = (count, total)
         kept: list[tuple[float, float]] = []
-        ka, kf = a0, f0
-        for a, f in points[:-1]:
+        ka, kf = a0, prev[1]
+        for a, f in played[:-1]:
             if abs(a - ka) >= 0.002 * max(a, 1e-9) or abs(f - kf) >= 0.01 * max(abs(f), abs(kf), 0.05):
                 kept.append((a, f))
                 ka, kf = a, f
         if len(kept) >= MAX_SUBSTEPS:
             kept = [kept[int(i * len(kept) / (MAX_SUBSTEPS - 1))] for i in range(MAX_SUBSTEPS - 1)]
-        kept.append(points[-1])
+        kept.append(played[-1])
         arr = np.array(kept)
-        return self.rows.step_path(arr[:, 0], arr[:, 1]).copy()
+        self.rows.step_path(arr[:, 0], arr[:, 1])
+        self._last_state = played[-1]
+
+    def load_noise_n(self) -> float:
+        """The load's one-sigma noise as the force samples of the paths show it: the
+        median of their successive differences over the last ``NOISE_WINDOW`` (robust
+        to a load step among them, and to a slow load change); 0 before 20 of them."""
+        if len(self._diffs) < 20:
+            return 0.0
+        return float(np.median(np.fromiter(self._diffs, float, len(self._diffs)))) / _MEDIAN_ABS_DIFF
+
+    def _take_samples(self, path: Sequence[tuple[float, float]] | None) -> None:
+        if not path:
+            self._last_sample = None
+            return
+        last = self._last_sample
+        for _, f in path:
+            if last is not None:
+                self._diffs.append(abs(f - last))
+            last = f
+        self._last_sample = last
+
+    def _at_load(self, load_n: float) -> tuple[np.ndarray, np.ndarray]:
+        """The memory family's delta and sliding at the frame's measured load, from the
+        committed state at the play's output y (the same a): the bank is stepped on to
+        y + |f_l - y| along the current leg and put back. Where the load went on in the
+        leg's direction that is the answer; where it went back (by less than the play,
+        which the noise does), the same curve continued backwards, 2 delta(y) -
+        delta(y + |f_l - y|), to second order in the difference: the springs are not
+        unloaded by what the play calls noise."""
+        rows = self.rows
+        a, y = self._last_state if self._last_state is not None else (rows.contact_radius_m, load_n)
+        along = (load_n - y) * self._leg
+        if along == 0.0:
+            return rows.delta_m.copy(), rows.sliding.copy()
+        # a step at the same a sets the limits to the values they have and moves only
+        # the springs in contact, those within a of the centre (common.mdr)
+        springs = rows.u.shape[1]
+        n = min(springs, int(a * springs / (EXTENT_RADII * self.finger.radius_m)) + 2)
+        u, delta, sliding = rows.u[:, :n].copy(), rows.delta_m.copy(), rows.sliding.copy()
+        rows.step_path(np.array([a]), np.array([y + abs(along) * self._leg]))
+        probed, probed_sliding = rows.delta_m.copy(), rows.sliding.copy()
+        rows.u[:, :n] = u
+        rows.delta_m[:] = delta
+        rows.sliding[:] = sliding
+        rows.tangential_force_n = y
+        if along > 0:
+            return probed, probed_sliding
+        return 2.0 * delta - probed, sliding
 
     def update(
         self,
@@ -239,7 +360,9 @@ class HistoryEstimator:
         a = contact_radius_m
         if not self.registered:
             self.register(a, 0.0)
-        memory = self._advance(a, load_n, path)
+        self._take_samples(path)
+        self._advance(a, load_n, path, PLAY_SIGMAS * max(force_noise_n, self.load_noise_n()))
+        memory, memory_sliding = self._at_load(load_n)
         predicted = np.stack([memory, self._cattaneo(a, load_n)])  # (families, K)
         # the measured delta as each candidate reads it: the template's own offset added back
         measured = a * offset_of_eccentricity_v(eccentricity_along_load + self._ecc0)
@@ -254,7 +377,7 @@ class HistoryEstimator:
         delta_ref = float(np.interp(math.log(self._mu_ref), self._log_mu, memory))
         var = displacement_noise_m**2 + (slope * force_noise_n) ** 2 + (s.model_error * delta_ref) ** 2
         chi = (measured - predicted) ** 2 / max(var, 1e-30)
-        slipping = np.stack([self.rows.sliding, abs(load_n) >= self.mu * f_n])
+        slipping = np.stack([memory_sliding, abs(load_n) >= self.mu * f_n])
         chi = np.where(slipping, np.maximum(chi, 25.0), chi)  # a candidate that slips is out
         keep = 1.0
         if self._last_stamp_s is not None and stamp_s > self._last_stamp_s:

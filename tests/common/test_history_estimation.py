@@ -139,3 +139,70 @@ def test_the_vectorised_disc_relation_matches_the_scalar_one() -> None:
     e = eccentricity_of_offset_v(x)
     assert np.allclose(e, [eccentricity_of_offset(v) for v in x], atol=1e-14)
     assert np.allclose(offset_of_eccentricity_v(e), x, atol=1e-9)
+
+
+RATE_HZ = 500.0  # the force sensor's samples between frames
+
+
+def run_sampled(mu: float, grip_n: float, load: Callable[[float], float], *, noise_n: float,
+                memory: bool, duration_s: float, seed: int = 1) -> dict[str, np.ndarray]:
+    """As :func:`run` at a steady grip, with the force sensor's samples between frames
+    (``noise_n`` on each, f_l and f_n) driving the bank through ``path``, as the
+    estimator service does; the truth sees the load without the sensor's noise.
+    The caller's ``force_noise_n`` is the service's default, 3 mN."""
+    rng = np.random.default_rng(seed)
+    truth = SpringRows(FINGER, [mu], springs=2000)
+    est = HistoryEstimator(FINGER)
+    a = contact_radius_m(grip_n, FINGER)
+    est.register(a, 0.0)
+    per_frame = int(RATE_HZ / FPS)
+    out: dict[str, list[float]] = {k: [] for k in ("phi", "true", "load", "mu")}
+    for i in range(1, int(duration_s * FPS)):
+        t = i / FPS
+        path = [(a * (1.0 + rng.normal(0.0, noise_n) / grip_n) ** (1.0 / 3.0),
+                 load(t - (per_frame - j) / RATE_HZ) + rng.normal(0.0, noise_n)) for j in range(per_frame)]
+        f_l = load(t)
+        d = truth.step(a, f_l)[0] if memory else cattaneo_displacement_m(f_l, mu, a, FINGER)
+        e = eccentricity_of_offset(d / a) + rng.normal(0.0, 0.005 / (PPM * a) * 4 / math.pi)
+        r = est.update(t, a, f_l + rng.normal(0.0, noise_n), e, 0.005 / PPM, 0.003, path[:-1])
+        out["phi"].append(r.phi if r.phi_std <= 0.05 else math.nan)
+        out["true"].append(f_l / (mu * grip_n))
+        out["load"].append(f_l)
+        out["mu"].append(r.mu_hat)
+    return {k: np.array(v) for k, v in out.items()}
+
+
+def test_the_sensors_noise_on_a_held_load_is_not_read_as_reversals() -> None:
+    """The demo's plateau (mu 0.5, 1.37 N on 13.7 N: phi 0.2) on a contact without
+    memory, the load's samples with the real-time board's 4.7 mN of noise on f_l
+    (docs/experiments.md) against the 3 mN the caller says; five seeds. Every down-up
+    of the noise was an unloading and a reloading of the memory family, which
+    remembered them: mu_hat 0.511 and a plateau bias of -0.0040 over the seeds (the
+    real-time demo's). Through the play the bank sees no reversal the noise makes."""
+    mu, grip = 0.5, 13.7
+    biases, mus = [], []
+    for seed in range(1, 6):
+        r = run_sampled(mu, grip, profile((0, 0), (1, 0), (1.2, 1.37), (20, 1.37)), noise_n=0.0047,
+                        memory=False, duration_s=12.0, seed=seed)
+        plateau = np.arange(1, len(r["phi"]) + 1) / FPS >= 2.2
+        biases.append(float(np.nanmean(r["phi"][plateau] - r["true"][plateau])))
+        mus.append(float(r["mu"][-1]))
+    print("plateau bias " + ", ".join(f"{b:+.4f}" for b in biases) + "; mu_hat "
+          + ", ".join(f"{m:.4f}" for m in mus) + f" (true {mu})")
+    assert abs(np.mean(biases)) <= 0.0015
+    assert abs(np.mean(mus) / mu - 1.0) <= 0.005
+
+
+@pytest.mark.parametrize("mu", [0.3, 1.0])
+def test_real_reversals_under_the_sensors_noise_are_kept(mu: float) -> None:
+    """The load cycles on a contact with memory, the load's samples noisy (2 mN, the
+    lockstep rig's): the reversals (hundreds of mN) pass the play, and the estimate
+    tracks the memorised state as in the noise-free test above (RMS 0.0055 and
+    0.0026 at mu 0.3 and 1.0 before the play, 0.0056 and 0.0027 with it)."""
+    r = run_sampled(mu, GRIP, cycles(mu), noise_n=0.002, memory=True, duration_s=30.0)
+    err = errors(r)
+    assert len(err) > 0.9 * np.count_nonzero(r["load"] > 0.05)
+    rms = float(np.sqrt(np.mean(err**2)))
+    print(f"mu {mu}: RMS {rms:.4f}, worst {np.max(np.abs(err)):.3f} over {len(err)} frames")
+    assert rms <= 0.03
+    assert np.max(np.abs(err)) <= 0.08
