@@ -119,12 +119,14 @@ def measure_tree(
             if (st := stats.get(pid)) is None:
                 continue
             key = (pid, st.start_ticks)
+            # named again at every sample: a child seen between its fork and its exec
+            # has its parent's command line (the controller was once "slipgrip")
+            argv = read_cmdline(pid)
             record = seen.get(key)
             if record is None:
-                name = process_name(read_cmdline(pid))
-                record = seen[key] = ProcessCpu(name, pid, 0.0, 0.0, 0.0, now, now)
-            elif record.name in ("python", "python3", "?"):  # exec'd since: name it again
-                record.name = process_name(read_cmdline(pid)) or record.name
+                record = seen[key] = ProcessCpu(process_name(argv), pid, 0.0, 0.0, 0.0, now, now)
+            elif argv:
+                record.name = process_name(argv)
             record.user_s, record.system_s, record.cpu_s = st.user_s, st.system_s, st.cpu_s
             record.last_seen_s = now
         pid_done, status, rusage = os.wait4(proc.pid, os.WNOHANG)

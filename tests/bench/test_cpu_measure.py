@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 from bench.proc_cpu import process_name
 from bench.test_cpu import format_table, measure_tree
@@ -35,6 +36,23 @@ def test_measure_tree_accounts_parent_and_child() -> None:
     table = format_table(run).splitlines()
     assert len(table) == 1 + 2 + 2  # header, two processes, total and load lines
     assert table[-2].startswith("total (kernel, whole tree)")
+
+
+def test_a_child_is_named_after_its_exec(tmp_path: Path) -> None:
+    # the child is seen between fork and exec with its parent's command line first
+    script = tmp_path / "burn.py"
+    script.write_text(_CHILD)
+    parent = (
+        "import os, sys, time\n"
+        "pid = os.fork()\n"
+        "if pid == 0:\n"
+        "    time.sleep(0.2)\n"
+        f"    os.execv(sys.executable, [sys.executable, {str(script)!r}, 'x'])\n"
+        "os.waitpid(pid, 0)\n"
+    )
+    run = measure_tree([sys.executable, "-c", parent], sample_s=0.02, timeout_s=60.0)
+    assert run.exit_code == 0
+    assert sorted(p.name for p in run.processes) == ["-c", "burn:x"]
 
 
 def test_process_names() -> None:
