@@ -84,6 +84,10 @@ PLAY_SIGMAS = 4.0
 #: and the caller's ``force_noise_n``
 NOISE_WINDOW = 500
 
+#: the measured (a, f_l) samples kept to pair the play's output with the radius the
+#: contact had when the load was there (HistoryEstimator._advance)
+RECENT_SAMPLES = 64
+
 #: median |x[i+1] - x[i]| of white Gaussian samples, in their sigma: sqrt(2) * 0.6745
 _MEDIAN_ABS_DIFF = math.sqrt(2.0) * 0.674490
 
@@ -192,6 +196,7 @@ class HistoryEstimator:
         self._last_state: tuple[float, float] | None = None  # (a, f_l) of the last step
         self._leg = 1.0  # the direction the play's output last moved in (+1 loading, -1 unloading)
         self._within = (0, 0.0)  # load samples since the play's output was last pushed: count, sum
+        self._recent: deque[tuple[float, float]] = deque(maxlen=RECENT_SAMPLES)  # (a, f_l) as measured
         self._diffs: deque[float] = deque(maxlen=NOISE_WINDOW)  # |successive differences| of the load
         self._last_sample: float | None = None  # the last force sample of the last path
         self._mu_ref = self.settings.prior_mu  # the last fit's mu, for the noise model
@@ -215,6 +220,7 @@ class HistoryEstimator:
         self._last_state = (a0, load_n)
         self._leg = -1.0 if load_n < 0 else 1.0
         self._within = (0, 0.0)
+        self._recent.clear()
         self.score[:] = 0.0
         self.weight = 0.0
         self._sensitivity = 0.0
@@ -230,6 +236,7 @@ class HistoryEstimator:
         self._last_state = (contact_radius_m, load_n)
         self._leg = -1.0 if load_n < 0 else 1.0
         self._within = (0, 0.0)
+        self._recent.clear()
 
     def _advance(self, contact_radius_m: float, load_n: float,
                  path: Sequence[tuple[float, float]] | None, play_n: float) -> None:
@@ -281,7 +288,22 @@ class HistoryEstimator:
                 bound = total / count - self._leg * 2.0 * sigma / math.sqrt(count)
                 if (bound - y) * self._leg > 0:
                     y = bound
-            played.append((a, y))
+            # The output lags the load in time, not only in size: on a ramp it is where
+            # the load was a few samples ago, and the radius it goes with is the one of
+            # then. Paired with the radius of now, a grip that rises with the load
+            # would meet a contact short of its load all along the ramp, and the
+            # springs entering the contact late would carry the difference (the
+            # load-cycle scenario's mu 0.5 read 20 % low from a 12 mN lag).
+            # A radius within the thinning's 0.2 % of the present one is the present one:
+            # the samples' radii carry the normal force's noise, which would make the
+            # contact breathe.
+            self._recent.append((a, f))
+            paired = self._recent[0][0]
+            for ak, fk in reversed(self._recent):
+                if (fk - y) * self._leg <= 0:
+                    paired = ak
+                    break
+            played.append((paired if abs(paired - a) >= 0.002 * a else a, y))
         self._within = (count, total)
         kept: list[tuple[float, float]] = []
         ka, kf = a0, prev[1]
@@ -315,33 +337,32 @@ class HistoryEstimator:
             last = f
         self._last_sample = last
 
-    def _at_load(self, load_n: float) -> tuple[np.ndarray, np.ndarray]:
-        """The memory family's delta and sliding at the frame's measured load, from the
-        committed state at the play's output y (the same a): the bank is stepped on to
-        y + |f_l - y| along the current leg and put back. Where the load went on in the
-        leg's direction that is the answer; where it went back (by less than the play,
-        which the noise does), the same curve continued backwards, 2 delta(y) -
-        delta(y + |f_l - y|), to second order in the difference: the springs are not
-        unloaded by what the play calls noise."""
+    def _at_load(self, contact_radius_m: float, load_n: float) -> tuple[np.ndarray, np.ndarray]:
+        """The memory family's delta and sliding at the frame's (a, f_l), from the committed
+        state (a_c, y), the play's output and the radius it is paired with: the bank is
+        taken to the frame's a at the load y, then on to y + |f_l - y| along the current
+        leg, and put back. Where the load went on in the leg's direction that is the
+        answer; where it went back (by less than the play, which the noise does), the
+        same curve continued backwards, 2 delta(y) - delta(y + |f_l - y|), to second
+        order in the difference: the springs are not unloaded by what the play calls
+        noise."""
         rows = self.rows
-        a, y = self._last_state if self._last_state is not None else (rows.contact_radius_m, load_n)
+        a_c, y = self._last_state if self._last_state is not None else (contact_radius_m, load_n)
         along = (load_n - y) * self._leg
-        if along == 0.0:
+        if along == 0.0 and a_c == contact_radius_m:
             return rows.delta_m.copy(), rows.sliding.copy()
-        # a step at the same a sets the limits to the values they have and moves only
-        # the springs in contact, those within a of the centre (common.mdr)
-        springs = rows.u.shape[1]
-        n = min(springs, int(a * springs / (EXTENT_RADII * self.finger.radius_m)) + 2)
-        u, delta, sliding = rows.u[:, :n].copy(), rows.delta_m.copy(), rows.sliding.copy()
-        rows.step_path(np.array([a]), np.array([y + abs(along) * self._leg]))
-        probed, probed_sliding = rows.delta_m.copy(), rows.sliding.copy()
-        rows.u[:, :n] = u
-        rows.delta_m[:] = delta
-        rows.sliding[:] = sliding
-        rows.tangential_force_n = y
-        if along > 0:
-            return probed, probed_sliding
-        return 2.0 * delta - probed, sliding
+        saved = _RowsState(rows, max(a_c, contact_radius_m))
+        a = np.array([contact_radius_m])
+        middle = rows.step_path(a, np.array([y])).copy()
+        probed, sliding = middle, rows.sliding.copy()
+        if along != 0.0:
+            probed = rows.step_path(a, np.array([y + abs(along) * self._leg])).copy()
+            if along > 0:
+                sliding = rows.sliding.copy()
+            else:
+                probed = 2.0 * middle - probed
+        saved.restore(rows)
+        return probed, sliding
 
     def update(
         self,
@@ -362,7 +383,7 @@ class HistoryEstimator:
             self.register(a, 0.0)
         self._take_samples(path)
         self._advance(a, load_n, path, PLAY_SIGMAS * max(force_noise_n, self.load_noise_n()))
-        memory, memory_sliding = self._at_load(load_n)
+        memory, memory_sliding = self._at_load(a, load_n)
         predicted = np.stack([memory, self._cattaneo(a, load_n)])  # (families, K)
         # the measured delta as each candidate reads it: the template's own offset added back
         measured = a * offset_of_eccentricity_v(eccentricity_along_load + self._ecc0)
@@ -450,3 +471,29 @@ def _parabolic_min(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
         return float(x1), 0.0
     offset = h * (y0 - y2) / (2.0 * (y2 - 2.0 * y1 + y0))
     return float(x1 + offset), float(curvature)
+
+
+class _RowsState:
+    """A bank's state saved before a probe and put back after it: the springs within
+    ``reach_m`` of the centre (the probe's radius and the committed one: no spring
+    beyond them moves) and the scalars of common.mdr.SpringRows."""
+
+    def __init__(self, rows: SpringRows, reach_m: float) -> None:
+        springs = rows.u.shape[1]
+        n = min(springs, int(reach_m * springs / (EXTENT_RADII * rows.finger.radius_m)) + 2)
+        self.n = n
+        self.u = rows.u[:, :n].copy()
+        self.limit = rows._limit[:, :n].copy()  # noqa: SLF001 - the bank's own state, put back as it was
+        self.delta = rows.delta_m.copy()
+        self.sliding = rows.sliding.copy()
+        self.scalars = (rows._active, rows.contact_radius_m, rows.normal_force_n,  # noqa: SLF001
+                        rows.tangential_force_n)
+
+    def restore(self, rows: SpringRows) -> None:
+        n = self.n
+        rows.u[:, :n] = self.u
+        rows._limit[:, :n] = self.limit  # noqa: SLF001
+        rows.delta_m[:] = self.delta
+        rows.sliding[:] = self.sliding
+        (rows._active, rows.contact_radius_m, rows.normal_force_n,  # noqa: SLF001
+         rows.tangential_force_n) = self.scalars
