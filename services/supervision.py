@@ -6,10 +6,13 @@ launcher's loop, looks at every supervised process; one that has exited is
 restarted (``ProcessGroup.restart``) if its policy says so, after a back-off, or
 left down with a line saying why.
 
-As docker does: the back-off starts at ``BackOff.first_s`` (0.5 s) and doubles
-with each failure in a row up to ``max_s`` (8 s); a process that ran at least
-``reset_after_s`` (10 s) before it exited counts as having started well, and the
-back-off starts again at ``first_s``. ``always`` and ``unless-stopped`` restart
+As docker does: the back-off starts at ``BackOff.first_s`` (0.1 s, docker's 100 ms)
+and doubles with each failure in a row up to ``max_s`` (8 s; docker's is a minute);
+a process that ran at least ``reset_after_s`` (10 s) before it exited counts as
+having started well, and the back-off starts again at ``first_s``: a service that
+fails after a healthy run is back as soon as it can start (the estimator's valid
+estimates within 2 s of its kill, issue 13), one that keeps failing waits longer
+each time. ``always`` and ``unless-stopped`` restart
 whatever the exit code, without a limit (they are the same here: nothing stops a
 service of ``slipgrip up`` but the end of ``slipgrip up``). ``on-failure``
 restarts on a non-zero exit (a signal included) at most ``N`` times
@@ -32,8 +35,9 @@ from common.errors import SlipgripError
 
 MODES = ("no", "always", "unless-stopped", "on-failure")
 DEFAULT_MAX_RESTARTS = 5
-#: the longest poll interval of ``Supervisor.poll``'s caller (s)
-POLL_S = 0.2
+#: the longest poll interval of ``Supervisor.poll``'s caller (s): how late an exit can
+#: be seen (0.2 s added up to 0.2 s to every restart; a poll is a waitpid per process)
+POLL_S = 0.05
 
 
 class RestartPolicyError(SlipgripError, ValueError):
@@ -90,7 +94,7 @@ class RestartPolicy:
 class BackOff:
     """The delays between restarts (s); see the module docstring."""
 
-    first_s: float = 0.5
+    first_s: float = 0.1
     max_s: float = 8.0
     window_s: float = 60.0
     reset_after_s: float = 10.0

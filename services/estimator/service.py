@@ -49,6 +49,8 @@ import argparse
 import json
 import logging
 import math
+import os
+import time
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -289,6 +291,10 @@ class EstimatorService:
 
     def attach(self, rt: Runtime) -> None:
         self.rt = rt
+        started = _process_age_s()
+        if started is not None:  # where a restart's time goes (docs/faults.md, the estimator's restart)
+            log.info("attaching %.2f s after the process started, %.2f s of CPU since (the interpreter, "
+                     "its imports, the session)", started, time.process_time())
         self._prewarm = Prewarm(rt, self.settings.prewarm_ms, self.prewarm)
         rt.subscribe(keys.WRENCH, Wrench, self.on_wrench)
         rt.subscribe(keys.FRAME, Frame, self.on_frame)
@@ -880,6 +886,17 @@ class EstimatorService:
         assert self.rt is not None
         self.published += 1
         self.rt.publish(keys.SLIP, msg)
+
+
+def _process_age_s() -> float | None:
+    """Seconds since this process started (Linux: /proc/self/stat's start time, in clock
+    ticks of the boot clock), or None where that cannot be read."""
+    try:
+        with open("/proc/self/stat") as f:
+            start_ticks = int(f.read().rsplit(")", 1)[1].split()[19])  # field 22, the start time
+        return time.clock_gettime(time.CLOCK_BOOTTIME) - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
 
 
 def add_estimator_args(parser: argparse.ArgumentParser, *, template_store: str = tpl.STORE_NONE) -> None:

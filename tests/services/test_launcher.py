@@ -457,7 +457,7 @@ def test_restart_policies_read_as_compose_writes_them() -> None:
     on_failure = RestartPolicy.parse("on-failure")
     assert on_failure.restarts(1) and on_failure.restarts(-9) and not on_failure.restarts(0)
     assert RestartPolicy.parse("always").restarts(0) and not RestartPolicy("no").restarts(1)
-    assert [BackOff().delay_s(n) for n in range(1, 7)] == [0.5, 1.0, 2.0, 4.0, 8.0, 8.0]
+    assert [BackOff().delay_s(n) for n in range(1, 9)] == [0.1, 0.2, 0.4, 0.8, 1.6, 3.2, 6.4, 8.0]
 
 
 class _FakeGroup:
@@ -568,7 +568,7 @@ def test_up_restarts_a_killed_service_under_on_failure_and_not_under_no(
     output = proc.output()
     assert code == 1, output  # the controller was left down after a failure
     assert re.search(r"estimator +exited with code -9 after [\d.]+ s; restart 1 of 5 within 60 s "
-                     r"in 0\.5 s \(restart: on-failure\)", output), output
+                     r"in 0\.1 s \(restart: on-failure\)", output), output
     assert re.search(r"^  estimator +restarted \(pid \d+, restart 1 after exit code -9\)$", output, re.M)
     assert re.search(r"controller +exited with code -9 .*; not restarted \(restart: no\)", output)
     assert re.search(r"^  estimator +exit 0$", output, re.M), output  # the restarted one stops cleanly
