@@ -15,12 +15,16 @@ class Progress:
         self.tty = sys.stderr.isatty()
         self._last = -math.inf
 
-    def update(self, t_s: float, extra: str = "") -> None:
+    def due(self, t_s: float) -> bool:
+        """Whether ``update(t_s)`` would write a line now (so its ``extra`` is worth making)."""
         if not self.enabled:
+            return False
+        return self.tty or time.monotonic() - self._last >= 5.0 or t_s >= self.total_s
+
+    def update(self, t_s: float, extra: str = "") -> None:
+        if not self.due(t_s):
             return
         now = time.monotonic()
-        if not self.tty and now - self._last < 5.0 and t_s < self.total_s:
-            return
         self._last = now
         end = "\r" if self.tty else "\n"
         sys.stderr.write(f"{self.prefix} t = {t_s:6.1f} / {self.total_s:.1f} s  {extra}   {end}")

@@ -41,6 +41,7 @@ from common.messages import Estop, MotorState, SimTruth, decode, encode
 from common.runtime import MSGPACK, query
 from services.launcher.group import RIG_NICE, ProcessGroup
 from services.sim.progress import Progress
+from services.sim.rig import STATS_KEY
 from services.sim.scenario_config import Scenario
 
 log = logging.getLogger(__name__)
@@ -116,28 +117,16 @@ def _camera_args(scn: Scenario) -> list[str]:
 
 
 class _Watch:
-    """The latest truth, the first wrench and a disabled drive, from the group's session
-    (callbacks only store). The truth comes at its 500 Hz: each one is decoded only
-    while ``follow_grip`` is set (the start-up grip is being watched); after that the
-    callback keeps the payload and ``truth`` decodes the latest when it is asked."""
+    """The start-up grip, the first wrench and a disabled drive, from the group's session
+    (callbacks only store). The truth (500 Hz) is subscribed to only while the start-up
+    grip is watched; the progress line then asks ``sim/stats`` when it writes
+    (``truth_line``) rather than take every truth for a line written at most 4 times a
+    second (what each delivered truth cost here: docs/cpu.md)."""
 
     def __init__(self) -> None:
-        self._truth_payload: bytes | None = None
-        self.follow_grip = True
         self.wrench_seen = threading.Event()
         self.drive_disabled = threading.Event()
         self.grips: deque[tuple[float, float]] = deque(maxlen=2000)  # (monotonic s, grip N)
-
-    @property
-    def truth(self) -> SimTruth | None:
-        """The latest truth, None before the first (or if it does not decode)."""
-        payload = self._truth_payload
-        if payload is None:
-            return None
-        try:
-            return decode(payload, SimTruth)
-        except Exception:  # a bad truth is not ours to judge here
-            return None
 
     def grip_settled(self, target_n: float, window_s: float = 0.3, tolerance: float = 0.01) -> bool:
         """The grip has stayed within ``tolerance`` of ``target_n`` for ``window_s``."""
@@ -153,17 +142,26 @@ class _Watch:
             return
 
     def on_truth(self, sample: zenoh.Sample) -> None:
-        payload = self._truth_payload = sample.payload.to_bytes()
-        if not self.follow_grip:
-            return
         try:
-            grip_n = decode(payload, SimTruth).grip_force_n
+            grip_n = decode(sample.payload.to_bytes(), SimTruth).grip_force_n
         except Exception:  # a bad truth is not ours to judge here
             return
         self.grips.append((time.monotonic(), grip_n))
 
     def on_wrench(self, sample: zenoh.Sample) -> None:
         self.wrench_seen.set()
+
+
+def truth_line(session: zenoh.Session, rig: str, timeout_s: float = 1.0) -> str:
+    """The progress line's truth (phi, grip, load) from ``sim/stats``; empty if the sim
+    does not answer within ``timeout_s`` or its reply is not what it should be."""
+    try:
+        truth = json.loads(query(session, keys.full_key(rig, STATS_KEY), timeout_s=timeout_s))["truth"]
+        phi = truth["phi"]
+        return (f"phi {min(phi, 9.99) if phi is not None else 9.99:5.3f}  f_g {truth['grip_force_n']:6.2f} N  "
+                f"f_l {truth['load_force_n']:5.2f} N")
+    except (SlipgripError, ValueError, KeyError, TypeError):  # the line is for a human: no error
+        return ""
 
 
 def _wait(condition: Callable[[], bool], timeout_s: float, what: str, group: ProcessGroup, log_of: str,
@@ -196,10 +194,9 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
         # a re-run replaces its own output (the default would write <name>.1.mcap)
         group.start("recorder", "services.recorder", ["-o", str(out_mcap), "--if-exists", "overwrite"])
         session = group.session
-        subs = [
-            session.declare_subscriber(keys.full_key(group.rig, keys.SIM_TRUTH), watch.on_truth),
-            session.declare_subscriber(keys.full_key(group.rig, keys.WRENCH), watch.on_wrench),
-        ]
+        truth_sub = session.declare_subscriber(keys.full_key(group.rig, keys.SIM_TRUTH), watch.on_truth)
+        wrench_sub = session.declare_subscriber(keys.full_key(group.rig, keys.WRENCH), watch.on_wrench)
+        subs = [truth_sub, wrench_sub]
         try:
             group.wait_alive(["sim", "recorder"], timeout_s=STARTUP_TIMEOUT_S)
             group.start("force", "services.force", [*force_bus.args, "--rate-hz", "500", "--tare-store", "none"])
@@ -207,7 +204,8 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
             if not watch.wrench_seen.wait(STARTUP_TIMEOUT_S):
                 raise SlipgripError(f"no wrench from the force service in {STARTUP_TIMEOUT_S:g} s; "
                                     f"see {group.log_path('force')}")
-            subs.pop().undeclare()  # the first wrench was all it was for (500 Hz after it)
+            subs.remove(wrench_sub)
+            wrench_sub.undeclare()  # the first wrench was all it was for (500 Hz after it)
             # the drive's heartbeat watchdog is a real drive's safety; here every process
             # shares two cores, where a thread can stall for a few hundred ms under load
             group.start("motor", "services.motor", [
@@ -227,7 +225,8 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
             # would on a real rig, and start the load only when it is in.
             _wait(lambda: watch.grip_settled(scn.controller.initial_grip_force_n), STARTUP_TIMEOUT_S,
                   "the start-up grip to settle", group, "sim")
-            watch.follow_grip = False
+            subs.remove(truth_sub)
+            truth_sub.undeclare()  # the settled grip was all it was for (500 Hz after it)
             reply = json.loads(query(session, keys.full_key(group.rig, "estimator/template"), timeout_s=5.0))
             if reply.get("status") != "registering":
                 raise SlipgripError(f"the estimator refused a new template before the load: {reply}")
@@ -245,10 +244,8 @@ def run_realtime(scn: Scenario, out_mcap: Path, *, progress: bool = True) -> tup
             t0 = time.monotonic()
             while not stop.wait(0.25):
                 t = time.monotonic() - t0
-                tr = watch.truth
-                extra = (f"phi {min(tr.phi, 9.99):5.3f}  f_g {tr.grip_force_n:6.2f} N  f_l {tr.load_force_n:5.2f} N"
-                         if tr is not None else "")
-                bar.update(min(t, scn.duration_s), extra)
+                if bar.due(min(t, scn.duration_s)):
+                    bar.update(min(t, scn.duration_s), truth_line(session, group.rig))
                 if t >= scn.duration_s:
                     break
                 if group.exited():

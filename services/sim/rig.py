@@ -1,8 +1,10 @@
 """The simulated rig service: the physical world, its truth, and its devices.
 
 Key out: ``sim/truth`` (SimTruth) at ``truth_rate_hz``.
-Queryable: ``sim/start``: starts the scenario clock (the load profile's t = 0)
-when ``start_on_query`` is set; replies JSON with the start stamp.
+Queryables: ``sim/start``: starts the scenario clock (the load profile's t = 0)
+when ``start_on_query`` is set; replies JSON with the start stamp. ``sim/stats``:
+the latest truth and the scenario time, JSON (read-only; a progress line asks it a
+few times a second rather than taking every truth).
 
 Devices, two ways:
 - ``can`` (real time, separate processes): the rig hosts the simulated
@@ -36,6 +38,8 @@ from services.sim.world import LoadProfile, RigModel, World
 log = logging.getLogger(__name__)
 
 DeviceMode = Literal["direct", "can"]
+
+STATS_KEY = "sim/stats"
 
 
 @dataclass(frozen=True)
@@ -102,6 +106,7 @@ class RigService:
         if not s.start_on_query:
             self._t0_ns = rt.now_ns()
         rt.queryable("sim/start", self.on_start_query)
+        rt.queryable(STATS_KEY, self.on_stats_query)
         steps_per_truth = s.physics_rate_hz / s.truth_rate_hz
         if abs(steps_per_truth - round(steps_per_truth)) < 1e-9:
             # one timer for both, one wake-up of the service thread instead of two, in
@@ -135,6 +140,17 @@ class RigService:
             self._t0_ns = self.rt.now_ns()
             log.info("scenario clock started")
         return json.dumps({"start_ns": self._t0_ns}).encode()
+
+    def on_stats_query(self, payload: bytes | None) -> bytes:
+        """``sim/stats``: the scenario time (s, 0 before the clock starts), whether it
+        started, and the latest truth's fields, JSON (a phi that is not finite as null)."""
+        truth = self._truth()
+        fields = {name: getattr(truth, name) for name in (
+            "stamp_ns", "phi", "mu", "grip_force_n", "load_force_n", "contact_radius_m",
+            "displacement_m", "gross_slip", "object_slip_m")}
+        fields = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in fields.items()}
+        return json.dumps({"scenario_time_s": self.scenario_time_s, "started": self._t0_ns is not None,
+                           "truth": fields}).encode()
 
     # ------------------------------------------------------------------ physics
     def _board_source(self, _time_s: float) -> tuple[float, ...]:
@@ -173,24 +189,25 @@ class RigService:
             self.on_truth()  # of the step before, as with its own timer
         self.on_physics()
 
-    def on_truth(self) -> None:
+    def _truth(self) -> SimTruth:
         assert self.rt is not None
         w = self.world
-        self.rt.publish(
-            keys.SIM_TRUTH,
-            SimTruth(
-                # the truth is of the last physics step, not of the moment it is sent
-                stamp_ns=self._world_ns if self._world_ns is not None else self.rt.now_ns(),
-                phi=w.phi,
-                mu=self.settings.model.mu,
-                grip_force_n=w.grip_force_n,
-                load_force_n=w.load_n,
-                contact_radius_m=w.contact_radius_m,
-                displacement_m=w.displacement_m,
-                gross_slip=w.sliding,
-                object_slip_m=w.slip_m,
-            ),
+        return SimTruth(
+            # the truth is of the last physics step, not of the moment it is sent
+            stamp_ns=self._world_ns if self._world_ns is not None else self.rt.now_ns(),
+            phi=w.phi,
+            mu=self.settings.model.mu,
+            grip_force_n=w.grip_force_n,
+            load_force_n=w.load_n,
+            contact_radius_m=w.contact_radius_m,
+            displacement_m=w.displacement_m,
+            gross_slip=w.sliding,
+            object_slip_m=w.slip_m,
         )
+
+    def on_truth(self) -> None:
+        assert self.rt is not None
+        self.rt.publish(keys.SIM_TRUTH, self._truth())
 
     # ------------------------------------------------------------------ direct devices
     def on_current_cmd(self, msg: CurrentCommand) -> None:

@@ -21,16 +21,9 @@ from pathlib import Path
 
 from common import keys
 from common.errors import ConfigError, SlipgripError
-from common.inprocess import InProcessBus
 from common.messages import Estop
-from services.camera.camera import SimCameraConfig
-from services.camera.service import CameraService
-from services.controller.service import ControllerService
-from services.estimator.service import EstimatorService, EstimatorSettings
-from services.recorder.recorder import Recorder, RecorderConfig
 from services.sim.progress import Progress
 from services.sim.realtime import run_realtime
-from services.sim.rig import RigService, RigSimSettings
 from services.sim.scenario_config import Scenario, add_override_args, load_scenario, scenario_names
 from services.sim.summary import RunSummary, format_summary, summarize
 
@@ -68,6 +61,16 @@ def run_lockstep(
     scn: Scenario, out_mcap: Path, *, progress: bool = True, with_controller: bool = True
 ) -> tuple[int, float]:
     """Run ``scn`` on the in-process runtime; returns (scenario start ns, wall seconds)."""
+    # the services of a lockstep run, imported here: a real-time run (slipgrip demo)
+    # starts them as processes of their own and needs none of them (cv2, the estimator)
+    from common.inprocess import InProcessBus
+    from services.camera.camera import SimCameraConfig
+    from services.camera.service import CameraService
+    from services.controller.service import ControllerService
+    from services.estimator.service import EstimatorService, EstimatorSettings
+    from services.recorder.recorder import Recorder, RecorderConfig
+    from services.sim.rig import RigService, RigSimSettings
+
     wall0 = time.monotonic()
     bus = InProcessBus(start_ns=LOCKSTEP_EPOCH_NS)
     try:
