@@ -29,8 +29,8 @@ unloading and a reloading, which Mindlin-Deresiewicz remembers: after such an
 excursion the bank's delta lies above the monotonic curve, a higher mu fits it,
 and the memory family, whose response to the noise is the flatter one, outscores
 the memoryless family on a contact without memory (the hold read mu 1.0-1.1 at a
-true 0.8; the demo's plateau, phi 0.2, a bias of -0.004 at the real-time board's
-4.7 mN: docs/experiments.md). While the load stands within the band, the play's
+true 0.8; the demo's plateau, phi 0.2, with the estimator alone, a bias of -0.004
+at the real-time board's 4.7 mN: docs/experiments.md). While the load stands within the band, the play's
 output goes on along its leg to the mean of the samples (a grip changed under a
 standing load then acts on the load the contact carries). The output still lags
 the load by up to the half-width, so each frame's prediction is the committed

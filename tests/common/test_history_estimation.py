@@ -178,7 +178,8 @@ def test_the_sensors_noise_on_a_held_load_is_not_read_as_reversals() -> None:
     (docs/experiments.md) against the 3 mN the caller says; five seeds. Every down-up
     of the noise was an unloading and a reloading of the memory family, which
     remembered them: mu_hat 0.511 and a plateau bias of -0.0040 over the seeds (the
-    real-time demo's). Through the play the bank sees no reversal the noise makes."""
+    size of the real-time demo's, which the closed loop's is not made of: see
+    docs/experiments.md). Through the play the bank sees no reversal the noise makes."""
     mu, grip = 0.5, 13.7
     biases, mus = [], []
     for seed in range(1, 6):
