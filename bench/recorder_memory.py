@@ -31,9 +31,11 @@ long the answer took (it waits behind the samples queued for the service thread:
 a recorder falling behind shows here first). At the end: each figure at
 ``--warm-s`` into the load (the soak's baseline) and at its end, with the growth
 (the soak's target is VmRSS growth under 10 %), the rise from the first sample (a
-step before ``--warm-s`` is missed by the soak's figure, not by this one), the recorder's last ``memory:``
-log line (glibc's in-use and free bytes), and the file's counts; ``--json``
-appends the same as one JSON line, for several runs side by side.
+step before ``--warm-s`` is missed by the soak's figure, not by this one), the
+recorder's last ``memory:`` log line, its CPU seconds over the load and the file's
+counts; ``--json`` appends the same, with the series, as one JSON line, for several
+runs side by side. Its figures before and after the recorder pinned glibc's
+thresholds are in docs/faults.md (Soak); ``--seconds 240 --busy 2`` there.
 
 ``--repo PATH`` runs the router and the recorder from another checkout (a before
 and after: ``git archive COMMIT | tar -x -C /tmp/before``); ``--recorder-arg``
@@ -190,6 +192,12 @@ def memory_sample(pid: int) -> dict[str, float]:
     return {k: round(v, 2) for k, v in out.items()}
 
 
+def cpu_s(pid: int) -> float:
+    """utime + stime of a process, s."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 COLUMNS = ("rss", "anon", "shmem", "heap", "arenas", "other_anon", "files", "zenoh_shm")
 STATS_COLUMNS = ("in_use", "free", "backlog", "reply_s")
 
@@ -286,7 +294,7 @@ def run(opts: argparse.Namespace) -> dict[str, Any]:
             if publisher.poll() is not None or recorder.poll() is not None or time.monotonic() > deadline:
                 raise SystemExit(f"no load reached the file: see {work}")
             time.sleep(0.1)
-        t0 = time.monotonic()
+        t0, cpu0 = time.monotonic(), cpu_s(recorder.pid)
         next_s = 0.0
         print(f"recorder pid {recorder.pid}, logs in {work}; MiB (reply_s in s):")
         print(" t_s  " + " ".join(f"{c:>10s}" for c in COLUMNS + STATS_COLUMNS))
@@ -306,6 +314,7 @@ def run(opts: argparse.Namespace) -> dict[str, Any]:
             end = memory_sample(recorder.pid)
             end.update(recorder_stats(session))
         samples.append((time.monotonic() - t0, end))
+        cpu = cpu_s(recorder.pid) - cpu0
         published = json.loads(Path(work / "publisher.log").read_text().strip().splitlines()[-1])
         memory_line = _last_memory_line(rec_log)
         for proc in busy:
@@ -337,7 +346,7 @@ def run(opts: argparse.Namespace) -> dict[str, Any]:
         "published": sum(published.values()), "in_file": sum(check.message_counts.values()),
         "gaps": meta.get("total_gaps"), "runtime_dropped": meta.get("dropped_by_runtime"),
         "backlog_dropped": meta.get("overflow_dropped"), "last_memory_line": memory_line,
-        "loadavg": os.getloadavg()[0], "series": [[round(t, 1), s] for t, s in samples],
+        "recorder_cpu_s": round(cpu, 2), "loadavg": os.getloadavg()[0], "series": [[round(t, 1), s] for t, s in samples],
     }  # fmt: skip
     print(f"warm ({opts.warm_s:.0f} s) -> end ({samples[-1][0]:.0f} s), MiB: " + ", ".join(
         f"{c} {warm[c]:.1f} -> {end[c]:.1f} ({growth[c]:+.1f})" for c in COLUMNS + STATS_COLUMNS[:3]))  # fmt: skip
@@ -346,7 +355,7 @@ def run(opts: argparse.Namespace) -> dict[str, Any]:
           f"({result['rss_rise_from_first_mb']:+.1f}), RssAnon {result['anon_rise_from_first_mb']:+.1f}")
     print(f"published {result['published']}, in the file {result['in_file']}, gaps {result['gaps']}, "
           f"dropped by the runtime {result['runtime_dropped']}, backlog drops {result['backlog_dropped']}; "
-          f"load average {result['loadavg']:.1f}")  # fmt: skip
+          f"recorder CPU {cpu:.1f} s over {samples[-1][0]:.0f} s; load average {result['loadavg']:.1f}")  # fmt: skip
     print(f"recorder's last memory line: {memory_line}")
     if opts.json:
         with open(opts.json, "a") as out:
