@@ -34,7 +34,8 @@ a recorder falling behind shows here first). At the end: each figure at
 step before ``--warm-s`` is missed by the soak's figure, not by this one), the
 recorder's last ``memory:`` log line, its CPU seconds over the load and the file's
 counts; ``--json`` appends the same, with the series, as one JSON line, for several
-runs side by side. Its figures before and after the recorder pinned glibc's
+runs side by side. The logs stay in the run's directory (printed), the recording
+only with ``--keep-file``. Its figures before and after the recorder pinned glibc's
 thresholds are in docs/faults.md (Soak); ``--seconds 240 --busy 2`` there.
 
 ``--repo PATH`` runs the router and the recorder from another checkout (a before
@@ -335,6 +336,8 @@ def run(opts: argparse.Namespace) -> dict[str, Any]:
     growth = {c: round(end[c] - warm[c], 2) for c in COLUMNS + STATS_COLUMNS[:3]}
     meta = read_metadata(path).get("recorder", {})
     check = check_file(path)
+    if not opts.keep_file:
+        path.unlink()  # hundreds of MB a run; the logs stay in the work directory
     result = {
         "seconds": opts.seconds, "busy": opts.busy, "rate_scale": opts.rate_scale,
         "recorder_args": opts.recorder_arg, "recorder_env": opts.recorder_env, "repo": str(repo), "exit": code,
@@ -378,6 +381,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--recorder-arg", action="append", default=[], help="a flag for the recorder")
     parser.add_argument("--recorder-env", action="append", default=[], metavar="NAME=VALUE",
                         help="an environment variable for the recorder (e.g. MALLOC_ARENA_MAX=1)")
+    parser.add_argument("--keep-file", action="store_true", help="keep the recording (deleted by default)")
     parser.add_argument("--json", help="append the figures as one JSON line to this file")
     run(parser.parse_args(argv))
     return 0
