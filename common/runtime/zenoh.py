@@ -185,6 +185,10 @@ class ZenohRuntime(_BaseRuntime):
         are in docs/faults.md, "Bad input and memory"). Not only after a burst seen
         here: a device or writer thread may free its backlog long after. A trim
         costs little when there is nothing to hand back, more the more it hands back.
+        What it cannot give back: the free top of a thread's arena (glibc trims only
+        the main arena's top; a thread arena's shrinks at a free past the trim
+        threshold, which glibc raises after large blocks are freed): the recorder
+        pins that threshold (services/recorder/recorder.py, ``pin_malloc_thresholds``).
         """
         self._malloc_trim = libc_malloc_trim()
         return self._malloc_trim is not None
