@@ -26,6 +26,7 @@ from services.sim.progress import Progress
 from services.sim.realtime import run_realtime
 from services.sim.scenario_config import Scenario, add_override_args, load_scenario, scenario_names
 from services.sim.summary import RunSummary, format_summary, summarize
+from services.sim.world import LoadProfile
 
 log = logging.getLogger(__name__)
 
@@ -113,6 +114,21 @@ def run_lockstep(
     return start_ns, time.monotonic() - wall0
 
 
+#: a load profile longer than this is named by its size in a figure's title
+TITLE_PROFILE_CHARS = 60
+
+
+def _load_label(load: LoadProfile) -> str:
+    """The load profile for a figure's title: its text (``t:N`` points), or for a long
+    one (a half-hour sine has thousands of points) its count, range and span."""
+    text = load.text()
+    if len(text) <= TITLE_PROFILE_CHARS:
+        return f"{text} (t:N)"
+    forces = [f for _, f in load.points]
+    span_s = load.points[-1][0] - load.points[0][0]
+    return f"{len(load.points)} points, {min(forces):g} to {max(forces):g} N over {span_s:g} s"
+
+
 def finish(scn: Scenario, mcap: Path, start_ns: int, wall_s: float) -> RunResult:
     """Summary and figure of a finished run."""
     from services.recorder.plot import collect, draw  # matplotlib: loaded only when a run is drawn
@@ -123,7 +139,7 @@ def finish(scn: Scenario, mcap: Path, start_ns: int, wall_s: float) -> RunResult
     )
     png = mcap.with_suffix(".png")
     c = scn.controller.control
-    title = f"{scn.name}: {c.law} law, mu {scn.model.mu:g}, phi_d {c.phi_target:g}, load {scn.load.text()} (t:N)"
+    title = f"{scn.name}: {c.law} law, mu {scn.model.mu:g}, phi_d {c.phi_target:g}, load {_load_label(scn.load)}"
     draw(collect(mcap, time_base="stamp", t0_ns=start_ns), png, title=title)
     summary_json = mcap.with_suffix(".summary.json")
     doc = summary.as_dict() | {"wall_s": wall_s, "mcap": str(mcap), "png": str(png)}

@@ -1,13 +1,15 @@
 """Scenarios in lockstep: outputs, determinism, overrides, the closed loop's behaviour."""
 
 import json
+import math
 
 import pytest
 
 from common.errors import ConfigError
 from services.recorder.mcapio import iter_messages
-from services.sim.scenario import main, run
+from services.sim.scenario import _load_label, main, run
 from services.sim.scenario_config import load_scenario
+from services.sim.world import LoadProfile
 
 
 def _overrides(**kw):
@@ -85,3 +87,11 @@ def test_gross_slip_reflex_stops_the_slide(tmp_path, reflex):
         assert truths[-1].grip_force_n > 2.0 / 0.3
     else:
         assert truths[-1].gross_slip and truths[-1].object_slip_m > 1.0
+
+
+def test_a_long_load_profile_is_named_by_its_size_in_the_figure_title() -> None:
+    short = LoadProfile.parse("0:0,4:1.37,12:2.74")
+    assert _load_label(short) == f"{short.text()} (t:N)"
+    points = tuple((t * 0.35, 2.0 + math.sin(t)) for t in range(5000))  # a long sine
+    label = _load_label(LoadProfile(points))
+    assert label == f"5000 points, {min(f for _, f in points):g} to {max(f for _, f in points):g} N over 1749.65 s"
