@@ -188,7 +188,7 @@ class ZenohRuntime(_BaseRuntime):
         What it cannot give back: the free top of a thread's arena (glibc trims only
         the main arena's top; a thread arena's shrinks at a free past the trim
         threshold, which glibc raises after large blocks are freed): the recorder
-        pins that threshold (services/recorder/recorder.py, ``pin_malloc_thresholds``).
+        pins that threshold (``common.process.pin_malloc_thresholds``).
         """
         self._malloc_trim = libc_malloc_trim()
         return self._malloc_trim is not None

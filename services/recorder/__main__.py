@@ -24,6 +24,7 @@ from typing import Any
 from common import keys
 from common.config import add_rig_args, config_of, rig_settings
 from common.errors import ConfigError
+from common.process import pin_malloc_thresholds
 from common.runtime import ZenohRuntime, enable_stack_dumps
 from common.settings import Flag, add_args, from_args, nested, setting
 from common.transport import add_common_args, zenoh_config_from_args
@@ -39,7 +40,6 @@ from services.recorder.recorder import (
     MemoryTrace,
     Recorder,
     RecorderConfig,
-    pin_malloc_thresholds,
 )
 
 log = logging.getLogger("services.recorder")

@@ -101,45 +101,6 @@ def _mallinfo2() -> Callable[[], _MallInfo2] | None:
 
 _MALLINFO2 = _mallinfo2()
 
-# mallopt(3) parameters (glibc's malloc.h) and the value both thresholds start at
-# (malloc.c: DEFAULT_TRIM_THRESHOLD, DEFAULT_MMAP_THRESHOLD_MIN)
-_M_TRIM_THRESHOLD = -1
-_M_MMAP_THRESHOLD = -3
-GLIBC_DEFAULT_THRESHOLD_BYTES = 128 * 1024
-
-
-def pin_malloc_thresholds() -> bool:
-    """Keep glibc's trim and mmap thresholds at the values they start at (128 KiB)
-    for the rest of the process, instead of letting glibc raise them; False (nothing
-    done) where the C library has no ``mallopt`` (not glibc).
-
-    Why (issue 14, docs/faults.md "Soak"): glibc raises its mmap
-    threshold to the size of any mmap'd block that is freed (up to 32 MiB) and its
-    trim threshold to twice that. The writer's chunk buffers (about 1 MiB at 0.5 s
-    chunks, up to the 4 MiB bound after a stall) are such blocks; after one is freed, blocks up to that size come from the
-    arenas, and a thread arena keeps up to the trim threshold free at its top.
-    ``malloc_trim(0)`` (``trim_memory_when_idle``) gives back the main arena's top
-    and the free pages of every arena's bins, but never a thread arena's top
-    (glibc's ``mtrim``): the recorder's RSS went up in steps, a larger chunk each
-    time, and stayed. Setting either threshold turns the raising off (mallopt(3));
-    then a block over 128 KiB is mmap'd on its own and unmapped when freed, and a
-    thread arena gives back its top beyond 128 KiB at the free that grows it. The
-    cost is an mmap and a munmap per such block: a few a second at the soak's rates
-    (a chunk buffer or two, the compressed chunk), one per frame for frames over
-    128 KiB.
-    """
-    try:
-        mallopt = ctypes.CDLL(ctypes.util.find_library("c")).mallopt
-    except (OSError, AttributeError, TypeError):
-        return False
-    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
-    mallopt.restype = ctypes.c_int
-    return bool(
-        mallopt(_M_MMAP_THRESHOLD, GLIBC_DEFAULT_THRESHOLD_BYTES)
-        and mallopt(_M_TRIM_THRESHOLD, GLIBC_DEFAULT_THRESHOLD_BYTES)
-    )
-
-
 def memory_fields() -> dict[str, float | int | None]:
     """Where this process's memory is, cheaply: ``rss_mb`` (VmRSS), ``rss_shmem_mb``
     (the part of it in shared mappings: the pages of zenoh's shared-memory pools this

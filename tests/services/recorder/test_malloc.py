@@ -20,7 +20,7 @@ from tests.conftest import REPO
 # as the runtime does at idle. Prints the RssAnon left, MiB.
 PROBE = """
 import ctypes, ctypes.util, json, sys, threading
-from services.recorder.recorder import pin_malloc_thresholds
+from common.process import pin_malloc_thresholds
 pinned = pin_malloc_thresholds() if sys.argv[1] == "pin" else None
 
 def rss_anon_mib():
