@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
 import numpy as np
@@ -144,11 +144,9 @@ class RigService:
     def on_stats_query(self, payload: bytes | None) -> bytes:
         """``sim/stats``: the scenario time (s, 0 before the clock starts), whether it
         started, and the latest truth's fields, JSON (a phi that is not finite as null)."""
-        truth = self._truth()
-        fields = {name: getattr(truth, name) for name in (
-            "stamp_ns", "phi", "mu", "grip_force_n", "load_force_n", "contact_radius_m",
-            "displacement_m", "gross_slip", "object_slip_m")}
-        fields = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in fields.items()}
+        truth = asdict(self._truth())
+        del truth["seq"]  # the publisher's count, not a fact of the world
+        fields = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in truth.items()}
         return json.dumps({"scenario_time_s": self.scenario_time_s, "started": self._t0_ns is not None,
                            "truth": fields}).encode()
 
