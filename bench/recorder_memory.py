@@ -194,9 +194,11 @@ def memory_sample(pid: int) -> dict[str, float]:
 
 
 def cpu_s(pid: int) -> float:
-    """utime + stime of a process, s."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    """utime + stime of a process, s (bench/proc_cpu.py's reader); 0 once it is gone."""
+    from bench.proc_cpu import read_stat  # after REPO is on sys.path, like the file's others
+
+    stat = read_stat(pid)
+    return stat.cpu_s if stat is not None else 0.0
 
 
 COLUMNS = ("rss", "anon", "shmem", "heap", "arenas", "other_anon", "files", "zenoh_shm")

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import zenoh
 
+from bench.proc_cpu import read_stat
 from common import keys
 from common.messages import Frame, SlipEstimate, Wrench, decode, encode
 from common.physics import Finger, contact_radius_m, displacement_m
@@ -69,13 +70,6 @@ class Restart:
                 f"(template {self.template_source}); the new process attached {self.attach_age_s:.2f} s "
                 f"after it started, with {self.attach_cpu_s:.2f} s of CPU, {self.cpu_at_valid_s:.2f} s "
                 f"at its first valid estimate")
-
-
-def _cpu_s(pid: int) -> float:
-    """User + system CPU time of process ``pid`` so far, s (/proc/PID/stat)."""
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
 
 
 def _log_time_s(line: str) -> float:
@@ -216,7 +210,9 @@ class RestartRig:
         killed = time.time()
         os.kill(self.group.process(NAME).pid, signal.SIGKILL)
         valid_t, _ = self.wait_valid(killed + 0.3, timeout_s)  # none in flight from the killed one
-        cpu_at_valid = _cpu_s(self.group.process(NAME).pid)
+        stat = read_stat(self.group.process(NAME).pid)
+        assert stat is not None, "the restarted estimator is gone"
+        cpu_at_valid = stat.cpu_s
         wait_until(lambda: len(self.tokens) and self.tokens[-1] > killed, timeout_s, 0.02, "the token")
         with self.lock:
             reports = [(t, line) for t, line in self.reports if t >= killed]
