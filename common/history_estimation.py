@@ -217,15 +217,20 @@ class HistoryEstimator:
         a0 = contact_radius_m
         delta0 = np.stack([self.rows.step(a0, load_n), self._cattaneo(a0, load_n)])
         self._ecc0 = eccentricity_of_offset_v(delta0 / a0) if a0 > 0 else np.zeros_like(delta0)
-        self._last_state = (a0, load_n)
-        self._leg = -1.0 if load_n < 0 else 1.0
-        self._within = (0, 0.0)
-        self._recent.clear()
+        self._start_play(a0, load_n)
         self.score[:] = 0.0
         self.weight = 0.0
         self._sensitivity = 0.0
         self._last_stamp_s = None
         self.registered = True
+
+    def _start_play(self, contact_radius_m: float, load_n: float) -> None:
+        """The committed state (a, f_l) reached by monotonic loading: the play's output
+        at the load, its leg the load's direction, nothing within the band yet."""
+        self._last_state = (contact_radius_m, load_n)
+        self._leg = -1.0 if load_n < 0 else 1.0
+        self._within = (0, 0.0)
+        self._recent.clear()
 
     def reset_contact(self, contact_radius_m: float, load_n: float) -> None:
         """After a gross slip the contact's state is not the bank's: load every candidate
@@ -233,10 +238,7 @@ class HistoryEstimator:
         rows = SpringRows(self.finger, self.mu, self.settings.springs)
         rows.step(contact_radius_m, load_n)
         self.rows = rows
-        self._last_state = (contact_radius_m, load_n)
-        self._leg = -1.0 if load_n < 0 else 1.0
-        self._within = (0, 0.0)
-        self._recent.clear()
+        self._start_play(contact_radius_m, load_n)
 
     def _advance(self, contact_radius_m: float, load_n: float,
                  path: Sequence[tuple[float, float]] | None, play_n: float) -> None:
