@@ -3,7 +3,9 @@
 One dataclass per message, with exactly the contract's field names. On the wire a
 message is a msgpack map with string keys and ``"v": 1``; ``encode`` writes it and
 ``decode`` reads it back, validating every field, so a service only ever sees a
-well-formed message or a ``MessageError`` with a short reason.
+well-formed message or a ``MessageError`` with a short reason. Both take a path compiled
+per message type for plain values (see "fast paths" below); what it cannot accept goes
+through the general checks, which give every rejection and its reason.
 
 Validation rules (the same in ``encode`` and ``decode``):
 
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import threading
 import types
 import typing
 from dataclasses import dataclass, field, fields
@@ -159,14 +162,21 @@ class SlipEstimate(Message):
         }
     )
 
+    #: NAN_OK in the order ``_check`` names the first NaN in
+    _NAN_OK_ORDER: ClassVar[tuple[str, ...]] = tuple(sorted(NAN_OK))
+
     def _check(self) -> str | None:
         if not self.valid:
             return None
-        for name in sorted(self.NAN_OK):
+        isfinite = math.isfinite
+        for name in self._NAN_OK_ORDER:
             value = getattr(self, name)
-            values = value if isinstance(value, tuple | list) else (value,)
-            if not all(math.isfinite(x) for x in values):
-                return f"field {name!r}: NaN in a valid estimate"
+            if type(value) is float:  # all but the vector: no tuple to make
+                if isfinite(value):
+                    continue
+            elif all(isfinite(x) for x in (value if isinstance(value, tuple | list) else (value,))):
+                continue
+            return f"field {name!r}: NaN in a valid estimate"
         return None
 
 
@@ -505,6 +515,110 @@ def _build(cls: type[M], values: dict[str, object]) -> M:
     return msg
 
 
+# ---------------------------------------------------------------------------- fast paths
+#
+# ``decode`` and ``encode`` run at 500 Hz in several processes (issue 16). Each message
+# type gets two functions compiled from its field table (as ``dataclasses`` compiles
+# ``__init__``): straight-line code that *accepts* a message whose every field is the
+# plain Python value it usually is (a finite float, an int, a list of finite floats, a
+# None for a nullable field), and returns None for anything else. None sends the message
+# down the general path above (``_build``, ``_checked``), which checks it again from the
+# start: every rejection, and every reason, is the general path's, so the fast path can
+# only agree with it (tests/common/test_messages.py compares the two on fuzzed maps).
+
+
+def _fast_condition(spec: FieldSpec, x: str) -> str | None:
+    """A Python expression, true when the value ``x`` (a variable name) of field ``spec``
+    is one the general path accepts and returns unchanged (for a vector: as a tuple of the
+    same floats); None for a kind without a fast path."""
+    def finite(item: str) -> str:
+        return f"isfinite({item})" if not spec.nan_ok else f"(isfinite({item}) or {item} != {item})"
+
+    kind = spec.kind
+    if kind == "float":
+        cond = f"type({x}) is float and {finite(x)}"
+    elif kind in ("int", "bool", "str", "bytes"):
+        cond = f"type({x}) is {kind}"
+    elif kind == "floats":
+        items = [f"{x}[{i}]" for i in range(typing.cast(int, spec.length))]
+        cond = " and ".join(
+            [f"(type({x}) is list or type({x}) is tuple)", f"len({x}) == {spec.length}"]
+            + [f"type({item}) is float and {finite(item)}" for item in items]
+        )
+    else:
+        return None
+    return f"{x} is None or ({cond})" if spec.nullable else cond
+
+
+class _Fast(typing.NamedTuple):
+    """The fast paths of one message type (``_compile_fast``)."""
+
+    #: the message of a wire map (msgpack's dict, any keys), or None
+    decode: typing.Callable[[dict[Any, Any]], Message | None]
+    #: the wire map of a message of the type, its own rule (``_check``) passed, or None
+    encode: typing.Callable[[Message], dict[str, Any] | None]
+
+
+def _compile_fast(cls: type[Message]) -> _Fast | None:
+    """The fast paths of ``cls``, or None if one of its fields has none (``Status``)."""
+    specs = [spec for spec in fields_of(cls).values() if spec.name != "v"]
+    assert [spec.name for spec in specs[:2]] == ["seq", "stamp_ns"]  # x0, x1 below
+    conditions = [_fast_condition(spec, f"x{i}") for i, spec in enumerate(specs)]
+    if any(cond is None for cond in conditions) or hasattr(cls, "__post_init__"):
+        return None
+    checks: list[str] = []
+    for i, (spec, cond) in enumerate(zip(specs, conditions, strict=True)):
+        checks += [f"    x{i} = get({spec.name!r})", f"    if not ({cond}):", "        return None"]
+    checks += ["    if x0 < 0 or x1 < 0:", "        return None"]
+    own_rule = cls._check is not Message._check
+    rule = ["    if msg._check() is not None:", "        return None"] if own_rule else []
+    # decode: the message built as its __init__ would (every field set, in order)
+    lines = ["def decode(values):", "    get = values.get", "    v = get('v')",
+             "    if type(v) is not int or v != SCHEMA_VERSION:", "        return None", *checks,
+             "    msg = new(cls)"]
+    for i, spec in enumerate(specs):
+        value = f"x{i}"
+        if spec.kind == "floats":
+            value = f"tuple(x{i})" if not spec.nullable else f"None if x{i} is None else tuple(x{i})"
+        lines.append(f"    msg.{spec.name} = {value}")
+    lines += [*rule, "    return msg"]
+    # encode: the wire map, "v" first (a vector's list or tuple goes out as an array)
+    entries = ", ".join(f"{spec.name!r}: x{i}" for i, spec in enumerate(specs))
+    lines += ["def encode(msg):", "    get = vars(msg).get", *checks, *rule,
+              f"    return {{'v': SCHEMA_VERSION, {entries}}}"]
+    namespace: dict[str, Any] = {"isfinite": math.isfinite, "SCHEMA_VERSION": SCHEMA_VERSION,
+                                 "new": object.__new__, "cls": cls}
+    exec("\n".join(lines), namespace)  # code made here from the field table only
+    return _Fast(namespace["decode"], namespace["encode"])
+
+
+_FAST: dict[type[Message], _Fast | None] = {}
+
+
+def _fast_of(cls: type[Message]) -> _Fast | None:
+    try:
+        return _FAST[cls]
+    except KeyError:
+        fast = _FAST[cls] = _compile_fast(cls)
+        return fast
+
+
+_packers = threading.local()
+
+
+def _pack(wire: dict[str, Any]) -> bytes:
+    """msgpack bytes of a wire map, by this thread's own ``Packer`` (``msgpack.packb``
+    makes a new one each call; a Packer is not for two threads at once)."""
+    try:
+        packer = _packers.packer
+    except AttributeError:
+        packer = _packers.packer = msgpack.Packer(use_bin_type=True)
+    return typing.cast(bytes, packer.pack(wire))
+
+
+_BYTES_LIKE = (bytes, bytearray, memoryview)
+
+
 def encode(msg: Message) -> bytes:
     """The msgpack bytes of ``msg`` (a map with string keys, ``"v": 1``, ``Frame.data`` as bin).
 
@@ -513,6 +627,11 @@ def encode(msg: Message) -> bytes:
     frame whose data does not match its size), so a bad message fails where it is made.
     """
     cls = type(msg)
+    fast = _fast_of(cls)
+    if fast is not None:
+        wire = fast.encode(msg)
+        if wire is not None:
+            return _pack(wire)
     fields_now = vars(msg)
     try:
         checked = _checked(cls, fields_now, lenient=True)
@@ -525,7 +644,7 @@ def encode(msg: Message) -> bytes:
     except _Bad as err:
         raise MessageError(f"{cls.__name__}: {err}") from None
     # tuples go out as msgpack arrays, as lists would
-    return typing.cast(bytes, msgpack.packb({"v": SCHEMA_VERSION, **checked}, use_bin_type=True))
+    return _pack({"v": SCHEMA_VERSION, **checked})
 
 
 def decode(payload: bytes | bytearray | memoryview, cls: type[M]) -> M:
@@ -537,7 +656,7 @@ def decode(payload: bytes | bytearray | memoryview, cls: type[M]) -> M:
     fields are ignored.
     """
     name = cls.__name__
-    if not isinstance(payload, bytes | bytearray | memoryview):
+    if not isinstance(payload, _BYTES_LIKE):
         raise MessageError(f"{name}: payload is {_type_name(payload)}, not bytes")
     try:
         obj = msgpack.unpackb(payload, raw=False, strict_map_key=False, use_list=True)
@@ -545,6 +664,12 @@ def decode(payload: bytes | bytearray | memoryview, cls: type[M]) -> M:
         raise MessageError(f"{name}: not msgpack ({type(err).__name__})") from err
     if not isinstance(obj, dict):
         raise MessageError(f"{name}: not a map but {_type_name(obj)}")
+    fast = _fast_of(cls)
+    if fast is not None:
+        # a non-str key equals no field name: the fast path reads the map as it is
+        msg = fast.decode(obj)
+        if msg is not None:
+            return typing.cast(M, msg)
     values = {k: v for k, v in obj.items() if isinstance(k, str)}
     try:
         return _build(cls, values)

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common import keys
+from common import keys, messages
 from common.errors import MessageError
 from common.messages import (
     MAX_FRAME_PIXELS,
@@ -379,3 +379,102 @@ def test_message_type_for(key: str, cls: type[Message] | None) -> None:
 )
 def test_key_matches(expr: str, key: str, hit: bool) -> None:
     assert keys.key_matches(expr, key) is hit
+
+
+# ---------------------------------------------------------------------------- fast paths
+# decode and encode take a compiled fast path for plain values (common.messages, "fast
+# paths"); every other message takes the general path. The fast path may only agree.
+
+def _general_decode(payload: bytes, cls: type[M]) -> M | str:
+    """The general path's message, or its reason (decode without the fast path)."""
+    obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    try:
+        return messages._build(cls, {k: v for k, v in obj.items() if isinstance(k, str)})
+    except messages._Bad as err:
+        return f"{cls.__name__}: {err}"
+
+
+def _decode_or_reason(payload: bytes, cls: type[M]) -> M | str:
+    try:
+        return decode(payload, cls)
+    except MessageError as err:
+        return err.reason
+
+
+EDGE_VALUES: list[Any] = [NAN, math.inf, -math.inf, -1, 0, 1, 2**64 - 1, -1.5, 2.0, True, False, None, "", "x",
+                          b"", msgpack.ExtType(1, b""), {}, {"a": 1.0}]
+# a vector of every length up to 4, one element an edge value
+EDGE_VECTORS: list[Any] = [[0.5] * n for n in range(5)] + [[0.5, x, 0.5] for x in EDGE_VALUES] + [[x, x] for x in EDGE_VALUES]
+edge_values = st.sampled_from(EDGE_VALUES + EDGE_VECTORS)
+plain_values = st.one_of(edge_values, st.integers(min_value=-(2**63), max_value=2**64 - 1), st.floats(), st.text(max_size=3))
+
+
+def _assert_agrees(payload: bytes, cls: type[Message]) -> None:
+    """decode's message or reason is the general path's, to the field's type (repr tells
+    1 from 1.0 and a list from a tuple); a decoded message encodes to its bytes."""
+    got, want = _decode_or_reason(payload, cls), _general_decode(payload, cls)
+    assert repr(got) == repr(want)
+    if isinstance(got, Message):
+        general = msgpack.packb({"v": 1, **messages._checked(cls, vars(got), True)}, use_bin_type=True)
+        assert encode(got) == general
+
+
+@pytest.mark.parametrize("cls", MESSAGE_TYPES, ids=lambda c: c.__name__)
+def test_fast_path_agrees_on_every_field_set_to_every_edge_value(cls: type[Message]) -> None:
+    for name in fields_of(cls):
+        for value in [_DELETE, *EDGE_VALUES, *EDGE_VECTORS]:
+            _assert_agrees(_mutate(cls, **{name: value}), cls)
+
+
+def _general_encode(msg: Message) -> bytes | str:
+    """The general path's bytes, or its reason (encode without the fast path)."""
+    cls = type(msg)
+    try:
+        checked = messages._checked(cls, vars(msg), True)
+        reason = cls(**checked)._check()  # type: ignore[arg-type]  # keys are exactly the fields
+    except messages._Bad as err:
+        reason = str(err)
+    if reason is not None:
+        return f"{cls.__name__}: {reason}"
+    out: bytes = msgpack.packb({"v": 1, **checked}, use_bin_type=True)
+    return out
+
+
+@pytest.mark.parametrize("cls", MESSAGE_TYPES, ids=lambda c: c.__name__)
+def test_fast_encode_agrees_on_every_field_set_to_every_edge_value(cls: type[Message]) -> None:
+    for name in fields_of(cls):
+        if name == "v":
+            continue
+        for value in [*EDGE_VALUES, *EDGE_VECTORS, tuple(EDGE_VECTORS[3]), np.float64(0.5), np.array([0.5] * 3)]:
+            msg = dataclasses.replace(sample_of(cls))
+            setattr(msg, name, value)
+            try:
+                got: bytes | str = encode(msg)
+            except MessageError as err:
+                got = err.reason
+            assert got == _general_encode(msg), (name, value)
+
+
+@pytest.mark.parametrize("msg", samples(), ids=lambda m: type(m).__name__)
+def test_the_samples_take_the_fast_path(msg: Message) -> None:
+    fast = messages._fast_of(type(msg))
+    if isinstance(msg, Status):
+        assert fast is None  # its map of rates has no fast path
+        return
+    assert fast is not None
+    assert fast.decode(msgpack.unpackb(encode(msg), raw=False)) == msg
+    general = msgpack.packb({"v": 1, **messages._checked(type(msg), vars(msg), True)}, use_bin_type=True)
+    assert packed(fast.encode(msg)) == general
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data(), cls=st.sampled_from(MESSAGE_TYPES))
+def test_fast_path_agrees_on_fuzzed_maps(data: st.DataObject, cls: type[Message]) -> None:
+    """Near-valid maps, up to three fields changed or dropped: as above."""
+    d = wire(sample_of(cls))
+    for name in data.draw(st.lists(st.sampled_from(list(fields_of(cls))), max_size=3)):
+        if data.draw(st.booleans()):
+            d[name] = data.draw(plain_values)
+        else:
+            d.pop(name, None)
+    _assert_agrees(packed(d), cls)
