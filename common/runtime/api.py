@@ -87,9 +87,17 @@ class Runtime(ABC):
         only the newest decoded message is kept."""
 
     @abstractmethod
-    def subscribe_raw(self, key_expr: str, handler: Callable[[str, bytes, int], None]) -> None:
+    def subscribe_raw(
+        self, key_expr: str, handler: Callable[[str, bytes, int], None], *, max_delay_s: float = 0.0
+    ) -> None:
         """Call ``handler(full_key, payload, recv_ns)`` for every sample on the *full*
-        key expression ``key_expr`` (e.g. ``slipgrip/rig0/**``); no decoding."""
+        key expression ``key_expr`` (e.g. ``slipgrip/rig0/**``); no decoding.
+        ``max_delay_s`` (0 to 1): the handler may run up to this long after the sample
+        came, so that one wake-up of the service thread serves the samples of that
+        while (for a subscriber that needs no low latency: the recorder); the order of
+        the work is kept, and the samples count against the queue's bounds as any.
+        ``recv_ns`` is when the sample came, not when the handler runs. Raises
+        ValueError outside [0, 1]."""
 
     @abstractmethod
     def publish_raw(self, full_key: str, payload: bytes) -> None:

@@ -60,6 +60,14 @@ class _BaseRuntime(Runtime):
     def _add_subscription(self, key_expr: str, deliver: Callable[[str, bytes, int], None]) -> None:
         """Arrange for ``deliver(full_key, payload, recv_ns)`` to run on the service thread."""
 
+    def _add_batched_subscription(
+        self, key_expr: str, deliver: Callable[[str, bytes, int], None], max_delay_ns: int
+    ) -> None:
+        """As ``_add_subscription``, but ``deliver`` may run up to ``max_delay_ns`` after
+        the sample came (so that one wake-up of the service thread serves several). By
+        default at once, which is within any bound."""
+        self._add_subscription(key_expr, deliver)
+
     @abstractmethod
     def _add_timer(self, timer: Timer, first_delay_ns: int) -> None: ...
 
@@ -162,13 +170,21 @@ class _BaseRuntime(Runtime):
 
         self._add_subscription(key_expr, deliver)
 
-    def subscribe_raw(self, key_expr: str, handler: Callable[[str, bytes, int], None]) -> None:
+    def subscribe_raw(
+        self, key_expr: str, handler: Callable[[str, bytes, int], None], *, max_delay_s: float = 0.0
+    ) -> None:
+        if not 0.0 <= max_delay_s <= 1.0:
+            raise ValueError(f"max_delay_s = {max_delay_s!r}: must be in [0, 1]")
+
         def deliver(full_key: str, payload: bytes, recv_ns: int) -> None:
             label = self._label(full_key)
             self._count(self._in, label)
             self._guard(label, handler, full_key, payload, recv_ns)
 
-        self._add_subscription(key_expr, deliver)
+        if max_delay_s > 0:
+            self._add_batched_subscription(key_expr, deliver, round(max_delay_s * 1e9))
+        else:
+            self._add_subscription(key_expr, deliver)
 
     def every(self, period_s: float, fn: Callable[[], None]) -> Timer:
         if not period_s > 0:

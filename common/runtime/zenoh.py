@@ -33,6 +33,7 @@ log = logging.getLogger(__name__)
 DEFAULT_QUEUE_SIZE = 1024
 DEFAULT_QUEUE_BYTES = 64 * 1024 * 1024  # four of the largest frames a Frame allows
 TRIM_INTERVAL_NS = 5_000_000_000  # malloc_trim at idle at most this often
+_NEVER_NS = 1 << 63  # _serve_by_ns of an empty queue
 
 
 class ZenohRuntime(_BaseRuntime):
@@ -70,6 +71,12 @@ class ZenohRuntime(_BaseRuntime):
         self._queue_size = queue_size
         self._queue_bytes = queue_bytes
         self._queued_bytes = 0
+        # monotonic ns by which the service thread must take up the queue: the earliest
+        # (arrival + allowed delay) of the items queued since it was last empty. The
+        # service thread is notified only when this moves earlier, so a burst, or the
+        # samples of a subscription that may wait (subscribe_raw's max_delay_s), cost
+        # one wake-up, not one each.
+        self._serve_by_ns = _NEVER_NS
         self._malloc_trim: Callable[[int], int] | None = None  # see trim_memory_when_idle
         self._trimmed_ns = 0
         self._cond = threading.Condition(self._lock)
@@ -119,6 +126,7 @@ class ZenohRuntime(_BaseRuntime):
         session.close()
         with self._cond:
             self._queue.clear()
+            self._serve_by_ns = _NEVER_NS
 
     def __enter__(self) -> ZenohRuntime:
         return self.open()
@@ -131,21 +139,24 @@ class ZenohRuntime(_BaseRuntime):
 
     # -- the service thread
 
-    def _enqueue(self, fn: Callable[..., None], *args: Any, size: int = 0) -> None:
+    def _enqueue(self, fn: Callable[..., None], *args: Any, size: int = 0, delay_ns: int = 0) -> None:
         """From any thread (zenoh's included): never blocks for long. ``size`` is the
         payload bytes the item holds (an item larger than the byte bound still goes
-        into an empty queue)."""
+        into an empty queue). ``delay_ns``: the item may wait this long for the service
+        thread (which then takes up everything queued, in order)."""
         overflow = False
         with self._cond:
-            while self._queue and (
-                len(self._queue) >= self._queue_size or self._queued_bytes + size > self._queue_bytes
-            ):
-                self._queued_bytes -= self._queue.popleft()[1]
+            queue = self._queue
+            while queue and (len(queue) >= self._queue_size or self._queued_bytes + size > self._queue_bytes):
+                self._queued_bytes -= queue.popleft()[1]
                 self._dropped += 1
                 overflow = True
-            self._queue.append((time.monotonic_ns(), size, fn, args))
+            now = time.monotonic_ns()
+            queue.append((now, size, fn, args))
             self._queued_bytes += size
-            self._cond.notify()
+            if now + delay_ns < self._serve_by_ns:
+                self._serve_by_ns = now + delay_ns
+                self._cond.notify()  # else the service thread is busy, or wakes by then
         if overflow:
             self._last_error = f"service thread behind: dropped {self._dropped} work items so far"
             self._warn_limited(
@@ -236,12 +247,17 @@ class ZenohRuntime(_BaseRuntime):
                 self._trim_if_due()
             with self._cond:
                 now = time.monotonic_ns()
+                queue = self._queue
                 # A message that arrived before the next timer was due runs first: a
                 # deadline timer must not overtake the very message it waits for.
                 timer_due = bool(self._timers) and self._timers[0][0] <= now
-                if self._queue and (not timer_due or self._queue[0][0] <= self._timers[0][0]):
-                    _, size, fn, args = self._queue.popleft()
+                if queue and (
+                    queue[0][0] <= self._timers[0][0] if timer_due else now >= self._serve_by_ns
+                ):
+                    _, size, fn, args = queue.popleft()
                     self._queued_bytes -= size
+                    if not queue:
+                        self._serve_by_ns = _NEVER_NS
                     work = (fn, args)
                 elif timer_due:
                     due, _, timer = heapq.heappop(self._timers)
@@ -255,6 +271,8 @@ class ZenohRuntime(_BaseRuntime):
                     work = (self._run_timer, (timer,))
                 else:
                     wait_ns = self._timers[0][0] - now if self._timers else 200_000_000
+                    if queue:  # samples that may wait: until the first of them may not
+                        wait_ns = min(wait_ns, self._serve_by_ns - now)
                     self._cond.wait(min(wait_ns, 200_000_000) / 1e9)
                     continue
             fn, args = work
@@ -292,10 +310,20 @@ class ZenohRuntime(_BaseRuntime):
         self._declared.append(self.session.declare_subscriber(keys.full_key(self.rig, key), on_sample))
 
     def _add_subscription(self, key_expr: str, deliver: Callable[[str, bytes, int], None]) -> None:
+        self._add_batched_subscription(key_expr, deliver, 0)
+
+    def _add_batched_subscription(
+        self, key_expr: str, deliver: Callable[[str, bytes, int], None], max_delay_ns: int
+    ) -> None:
+        # A sample queued with a delay wakes the service thread only if nothing queued
+        # before it already will: at 2,000 samples a second and 20 ms, some 50 wake-ups
+        # instead of 2,000 (and the queue's bounds and drop count as for any item).
+        enqueue = self._enqueue
+
         def on_sample(sample: zenoh.Sample) -> None:
             recv_ns = time.time_ns()
             payload = sample.payload.to_bytes()
-            self._enqueue(deliver, str(sample.key_expr), payload, recv_ns, size=len(payload))
+            enqueue(deliver, str(sample.key_expr), payload, recv_ns, size=len(payload), delay_ns=max_delay_ns)
 
         self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
 

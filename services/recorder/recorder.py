@@ -3,8 +3,9 @@
 The zenoh side hands each sample to ``Recorder.on_sample`` (through the
 runtime's ``subscribe_raw``); that path only reads ``seq`` and ``stamp_ns``
 from the msgpack header, counts gaps in ``seq`` per publisher and queues the
-payload. A payload whose header cannot be read (not msgpack, a field missing,
-a negative or float stamp) is counted and recorded as it came, stamped with
+payload (the samples of up to ``RECEIVE_DELAY_S`` come in one wake-up of the
+service thread, and the writer takes up its queue in batches). A payload whose
+header cannot be read (not msgpack, a field missing, a negative or float stamp) is counted and recorded as it came, stamped with
 its receive time: bad input is never fatal. A writer thread appends to the
 file, closes a chunk when it is older than ``chunk_age_s`` (or bigger than
 ``chunk_size_bytes``) and fsyncs every ``fsync_s``, so a kill loses at most
@@ -20,7 +21,6 @@ import ctypes.util
 import json
 import logging
 import os
-import queue
 import stat
 import sys
 import threading
@@ -43,6 +43,10 @@ log = logging.getLogger(__name__)
 SERVICE = "recorder"
 STATS_KEY = "recorder/stats"  # queryable: JSON of status_fields(), relative to the rig
 MEMORY_LOG_S = 60.0  # the "memory:" log line (memory_fields()) this often
+# a sample may wait this long for the service thread (subscribe_raw's max_delay_s; at
+# most a quarter of the chunk's age and of the fsync interval): one wake-up of the
+# service thread for the ~100 samples of 50 ms of the demo, not one each
+RECEIVE_DELAY_S = 0.05
 
 
 @dataclass
@@ -274,20 +278,27 @@ class SeqTracker:
         return out
 
 
-_STOP = object()
+WRITER_POLL_S = 0.1  # the writer takes up what was queued at least this often
 
 
 class WriterThread:
     """Owns the RecordingWriter; takes messages from a queue and writes them.
 
-    The queue is bounded by the payload bytes it holds (``max_queue_bytes``).
-    At the bound, ``overflow="drop"`` (the live recorder) leaves the message
-    out and counts it in ``overflow_dropped``, so the caller (the service
-    thread) never waits; ``overflow="wait"`` (a lock-step simulation, whose
-    clock is the caller) waits for the writer. A chunk is closed when it is
-    ``chunk_age_s`` old; every ``fsync_s`` (None: never) the chunk is closed and
-    the file fsynced. ``on_error(text)`` is called once, from this thread, if
-    writing fails; after that, messages are no longer accepted.
+    The queue is bounded by the payload bytes it holds (``max_queue_bytes``; a
+    message counts until it is written). At the bound, ``overflow="drop"`` (the
+    live recorder) leaves the message out and counts it in ``overflow_dropped``, so
+    the caller (the service thread) never waits; ``overflow="wait"`` (a lock-step
+    simulation, whose clock is the caller) waits for the writer. A chunk is closed
+    when the first message put into it is ``chunk_age_s`` old, less ``age_slack_s``
+    (the time a message may have waited before it was put: the runtime's delay);
+    every ``fsync_s`` (None: never), likewise, the chunk is closed and the file
+    fsynced. ``on_error(text)`` is called once, from this thread, if writing fails;
+    after that, messages are no longer accepted.
+
+    ``put`` wakes the writer only when the queue passes an eighth of its bound or a
+    producer has to wait for room: else the writer takes up the whole queue every
+    ``WRITER_POLL_S`` (at most half the chunk's age) and at the chunk's and the
+    fsync's deadlines: some ten wake-ups a second instead of one a message.
     """
 
     def __init__(
@@ -299,19 +310,28 @@ class WriterThread:
         on_error: Callable[[str], None],
         fsync_s: float | None = None,
         overflow: str = "wait",
+        age_slack_s: float = 0.0,
     ) -> None:
         if overflow not in OVERFLOW_MODES:
             raise ValueError(f"overflow must be one of {OVERFLOW_MODES}, got {overflow!r}")
         self._writer = writer
-        self._chunk_age_s = chunk_age_s
-        self._fsync_s = fsync_s
+        self._chunk_age_s = max(chunk_age_s - age_slack_s, 0.0)
+        self._fsync_s = None if fsync_s is None else max(fsync_s - age_slack_s, 0.0)
         self._max_queue_bytes = max_queue_bytes
+        self._wake_bytes = max(max_queue_bytes // 8, 1)
+        # below the chunk's age: what is put into an idle writer is taken up in time
+        self._poll_s = min(WRITER_POLL_S, self._chunk_age_s / 2)
         self._drop_on_overflow = overflow == "drop"
         self._on_error = on_error
-        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        # (key, payload, log_time_ns, stamp_ns, seq) in the order put; swapped whole
+        self._pending: list[tuple[str, bytes, int, int, int]] = []
+        self._pending_since: float | None = None  # monotonic s of the first put into it
+        self._stopping = False
         self._queued_bytes = 0
+        self._waiting = 0  # producers waiting for room
         self._lock = threading.Lock()
-        self._space = threading.Condition(self._lock)
+        self._space = threading.Condition(self._lock)  # producers wait on it
+        self._work = threading.Condition(self._lock)  # the writer waits on it
         self.dropped = 0  # after a write error
         self.overflow_dropped = 0  # the queue at its bound (overflow="drop")
         self.waits = 0  # times put() waited for the writer (overflow="wait", at its bound)
@@ -331,7 +351,7 @@ class WriterThread:
         failed (counted in ``dropped``). With ``overflow="wait"`` a full backlog
         makes this wait for the writer."""
         size = len(payload)
-        with self._space:
+        with self._lock:
             while (
                 self.error is None
                 and self._queued_bytes > 0
@@ -341,12 +361,19 @@ class WriterThread:
                     self.overflow_dropped += 1
                     return False
                 self.waits += 1
+                self._waiting += 1
+                self._work.notify()
                 self._space.wait(0.1)
+                self._waiting -= 1
             if self.error is not None:
                 self.dropped += 1
                 return False
+            if not self._pending:
+                self._pending_since = time.monotonic()
+            self._pending.append((key, payload, log_time_ns, stamp_ns, seq))
             self._queued_bytes += size
-        self._queue.put((key, payload, log_time_ns, stamp_ns, seq))
+            if self._queued_bytes >= self._wake_bytes:
+                self._work.notify()
         return True
 
     @property
@@ -359,39 +386,52 @@ class WriterThread:
         return self._writer.summary_bytes_held
 
     def _fail(self, err: Exception) -> None:
-        with self._space:
+        with self._lock:
             self.error = str(err)
             self._space.notify_all()
         log.error("recording stopped: %s", err)
         self._on_error(str(err))
 
-    def _timeout(self, chunk_started: float | None, unsynced_since: float | None) -> float | None:
-        deadlines = []
+    def _timeout(self, chunk_started: float | None, unsynced_since: float | None) -> float:
+        deadlines = [time.monotonic() + self._poll_s]
         if chunk_started is not None:
             deadlines.append(chunk_started + self._chunk_age_s)
         if unsynced_since is not None and self._fsync_s is not None:
             deadlines.append(unsynced_since + self._fsync_s)
-        return max(0.0, min(deadlines) - time.monotonic()) if deadlines else None
+        return max(0.0, min(deadlines) - time.monotonic())
+
+    def _take(self, timeout_s: float) -> tuple[list[tuple[str, bytes, int, int, int]], float | None, bool]:
+        """What was put since the last call, when the first of it was put, and whether
+        stop() was called; waits up to ``timeout_s`` unless there is much, or stopping."""
+        with self._lock:
+            if not self._stopping and self._queued_bytes < self._wake_bytes and not self._waiting:
+                self._work.wait(timeout_s)
+            batch, self._pending = self._pending, []
+            since, self._pending_since = self._pending_since, None
+            return batch, since, self._stopping
+
+    def _release(self, size: int) -> None:
+        with self._lock:
+            self._queued_bytes -= size
+            if self._waiting:
+                self._space.notify_all()
 
     def _run(self) -> None:
         writer = self._writer
-        chunk_started: float | None = None  # first message of the open chunk
+        chunk_started: float | None = None  # first message put into the open chunk
         unsynced_since: float | None = None  # first message not yet fsynced
         while True:
+            batch, since, stopping = self._take(self._timeout(chunk_started, unsynced_since))
+            if self.error is not None:  # drain; nothing more reaches the file
+                self._release(sum(len(item[1]) for item in batch))
+                if stopping:
+                    return
+                continue
+            done = 0
             try:
-                item = self._queue.get(timeout=self._timeout(chunk_started, unsynced_since))
-            except queue.Empty:
-                item = None
-            if item is _STOP:
-                return
-            if self.error is not None:
-                continue  # drain; nothing more reaches the file
-            try:
-                if item is not None:
-                    key, payload, log_time_ns, stamp_ns, seq = item
-                    with self._space:
-                        self._queued_bytes -= len(payload)
-                        self._space.notify_all()
+                for key, payload, log_time_ns, stamp_ns, seq in batch:
+                    done += 1
+                    self._release(len(payload))
                     try:
                         writer.write(key, payload, log_time_ns, stamp_ns, seq)
                     except ValueError as err:  # checked before anything was written
@@ -399,9 +439,9 @@ class WriterThread:
                         log.warning("%s: message left out: %s", key, err)
                     else:
                         self.written += 1
-                        now = time.monotonic()
-                        chunk_started = now if chunk_started is None else chunk_started
-                        unsynced_since = now if unsynced_since is None else unsynced_since
+                        assert since is not None
+                        chunk_started = since if chunk_started is None else chunk_started
+                        unsynced_since = since if unsynced_since is None else unsynced_since
                 now = time.monotonic()
                 if (
                     unsynced_since is not None
@@ -425,13 +465,22 @@ class WriterThread:
             except Exception as err:  # a bug: stop the recording loudly, never hang put()
                 log.exception("recorder writer thread failed")
                 self._fail(err)
+            finally:
+                if done < len(batch):  # left in the queue by a failure: no longer held
+                    self._release(sum(len(item[1]) for item in batch[done:]))
+            if stopping:
+                with self._lock:
+                    if not self._pending:
+                        return
 
     def stop(self, final_metadata: dict[str, dict[str, str]]) -> None:
         """Write what is queued, the final metadata, summary and index; close the file.
 
         Raises RecordingError if the file could not be finished.
         """
-        self._queue.put(_STOP)
+        with self._lock:
+            self._stopping = True
+            self._work.notify()
         self._thread.join()
         if self.error is not None:
             self._writer.abandon()
@@ -471,6 +520,8 @@ class Recorder:
             else create_recording(config.path, config.if_exists, **options)
         )
         self.path = str(writer.path)
+        fsync_bound_s = RECEIVE_DELAY_S if config.fsync_s is None else config.fsync_s / 4
+        self.receive_delay_s = min(RECEIVE_DELAY_S, config.chunk_age_s / 4, fsync_bound_s)
         self._writer = WriterThread(
             writer,
             chunk_age_s=config.chunk_age_s,
@@ -478,6 +529,7 @@ class Recorder:
             on_error=self._on_write_error,
             fsync_s=config.fsync_s,
             overflow=config.overflow,
+            age_slack_s=self.receive_delay_s,  # the chunk's age counted from the sample's arrival
         )
         self._writer.start()
         self._closed = False
@@ -490,7 +542,7 @@ class Recorder:
     def attach(self, rt: Any) -> None:
         """Subscribe to the key expression and start the periodic status check."""
         self._rt = rt
-        rt.subscribe_raw(self.config.key_expr, self.on_sample)
+        rt.subscribe_raw(self.config.key_expr, self.on_sample, max_delay_s=self.receive_delay_s)
         rt.queryable(STATS_KEY, self._stats_reply)
         rt.every(1.0, self._report)
         log.info("recording %s to %s", self.config.key_expr, self.path)

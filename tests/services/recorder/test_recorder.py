@@ -217,7 +217,7 @@ class _StubRuntime:
         self.errors: list[str] = []
         self.stop_code: int | None = None
 
-    def subscribe_raw(self, key_expr, handler) -> None:
+    def subscribe_raw(self, key_expr, handler, *, max_delay_s=0.0) -> None:
         self.handler = handler
 
     def queryable(self, key, handler) -> None:
