@@ -63,7 +63,7 @@ def read_cmdline(pid: int) -> list[str]:
 def process_name(argv: list[str]) -> str:
     """A short name for a process from its argv: ``router`` for our zenoh router,
     ``can-bus`` for a python-can-remote server, the module after ``-m`` (its last
-    part: ``force``, ``sim``), ``dora-ROLE`` for a bench/dora node, ``dora-run`` for
+    part: ``force``, ``sim``; a ``common.standby``'s, its service's), ``dora-ROLE`` for a bench/dora node, ``dora-run`` for
     dora's CLI, ``controller`` for the publish probe run as the controller,
     ``SCRIPT:ARG`` for a script with an argument, else the program's base name
     (``-c`` for ``python -c``); ``?`` without an argv."""
@@ -72,6 +72,8 @@ def process_name(argv: list[str]) -> str:
     for i, arg in enumerate(argv):
         if arg == "-m" and i + 1 < len(argv):
             module = argv[i + 1]
+            if module == "common.standby" and i + 2 < len(argv):  # a standby: of its service
+                module = argv[i + 2]
             return "router" if module == "common.transport" else module.rsplit(".", 1)[-1]
         if arg.endswith("nodes.py") and i + 1 < len(argv):
             return "dora-" + argv[i + 1]

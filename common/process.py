@@ -14,7 +14,9 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import faulthandler
+import os
 import signal
+import time
 from collections.abc import Callable
 
 STACK_DUMP_SIGNAL = signal.SIGUSR2
@@ -85,3 +87,14 @@ def pin_malloc_thresholds() -> bool:
 
 
 __all__ = ["STACK_DUMP_SIGNAL", "enable_stack_dumps", "libc_malloc_trim", "pin_malloc_thresholds"]
+
+
+def process_age_s() -> float | None:
+    """Seconds since this process started (Linux: /proc/self/stat's start time, in clock
+    ticks of the boot clock), or None where that cannot be read."""
+    try:
+        with open("/proc/self/stat") as f:
+            start_ticks = int(f.read().rsplit(")", 1)[1].split()[19])  # field 22, the start time
+        return time.clock_gettime(time.CLOCK_BOOTTIME) - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None

@@ -49,7 +49,6 @@ import argparse
 import json
 import logging
 import math
-import os
 import time
 from collections import deque
 from collections.abc import Mapping
@@ -71,8 +70,10 @@ from common.estimation import (
 from common.history_estimation import SLIP_METHODS, HistoryEstimator, HistorySettings
 from common.messages import Frame, SlipEstimate, Wrench, encode
 from common.prewarm import Prewarm, check_lead_ms
+from common.process import process_age_s
 from common.runtime import Runtime, Timer
 from common.settings import add_args, from_args, setting, settings_given, table_of
+from common.standby import woken_since
 from common.vision import ContactMeasurement, Template, Threshold, analyze_contact, load_image
 from services.estimator import template as tpl
 from services.estimator.alignment import Aligned, Lookup, WrenchBuffer, WrenchSample
@@ -291,8 +292,13 @@ class EstimatorService:
 
     def attach(self, rt: Runtime) -> None:
         self.rt = rt
-        started = _process_age_s()
-        if started is not None:  # where a restart's time goes (docs/faults.md, the estimator's restart)
+        # where a restart's time goes (docs/faults.md, the estimator's restart)
+        woken = woken_since()
+        started = process_age_s()
+        if woken is not None:
+            log.info("attaching %.2f s after it was woken from its standby, %.2f s of CPU since (the "
+                     "session; its imports were done before)", *woken)
+        elif started is not None:
             log.info("attaching %.2f s after the process started, %.2f s of CPU since (the interpreter, "
                      "its imports, the session)", started, time.process_time())
         self._prewarm = Prewarm(rt, self.settings.prewarm_ms, self.prewarm)
@@ -886,17 +892,6 @@ class EstimatorService:
         assert self.rt is not None
         self.published += 1
         self.rt.publish(keys.SLIP, msg)
-
-
-def _process_age_s() -> float | None:
-    """Seconds since this process started (Linux: /proc/self/stat's start time, in clock
-    ticks of the boot clock), or None where that cannot be read."""
-    try:
-        with open("/proc/self/stat") as f:
-            start_ticks = int(f.read().rsplit(")", 1)[1].split()[19])  # field 22, the start time
-        return time.clock_gettime(time.CLOCK_BOOTTIME) - start_ticks / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError, AttributeError):
-        return None
 
 
 def add_estimator_args(parser: argparse.ArgumentParser, *, template_store: str = tpl.STORE_NONE) -> None:

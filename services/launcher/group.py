@@ -43,6 +43,7 @@ from common.canbus import LoopbackCanServer
 from common.children import die_with_parent
 from common.errors import SlipgripError
 from common.process import STACK_DUMP_SIGNAL
+from common.standby import GO as STANDBY_GO
 from common.transport import free_loopback_port, zenoh_config
 
 log = logging.getLogger(__name__)
@@ -72,6 +73,11 @@ class ServiceStartError(SlipgripError, RuntimeError):
 #: motor its commands; with the recorder left at 0, zenoh dropped messages on their
 #: way to it (docs/faults.md, "Priority")
 RIG_NICE = -10
+#: what a standby runs (``ProcessGroup.start_standby``)
+STANDBY_MODULE = "common.standby"
+#: how long a standby is given to go at each step of its stop (the end of its stdin,
+#: SIGTERM, SIGKILL)
+STANDBY_STOP_S = 1.0
 
 
 @dataclass
@@ -86,6 +92,8 @@ class _Entry:
     env: dict[str, str] | None = None
     #: its niceness (``ProcessGroup``'s ``nice``)
     nice: int = 0
+    #: a process waiting, its imports done, to take over a restart (``start_standby``)
+    standby: subprocess.Popen[bytes] | None = None
 
 
 def _child_setup(nice: int) -> Callable[[], None] | None:
@@ -342,7 +350,9 @@ class ProcessGroup:
                         "(docs/faults.md, \"Priority\"); --nice 0 silences this", entry.name, got, entry.nice)
 
     @staticmethod
-    def _popen(entry: _Entry, mode: str) -> subprocess.Popen[bytes]:
+    def _popen(entry: _Entry, mode: str, standby: bool = False) -> subprocess.Popen[bytes]:
+        """Start ``entry``'s command, or with ``standby`` a ``common.standby`` of it (its
+        stdin a pipe: the launcher's line ``go`` makes it the service)."""
         assert entry.log_path is not None
         full_env = dict(os.environ)
         full_env["PYTHONPATH"] = os.pathsep.join(
@@ -350,10 +360,11 @@ class ProcessGroup:
         )
         full_env["PYTHONUNBUFFERED"] = "1"
         full_env.update(entry.env or {})
+        run = [STANDBY_MODULE, entry.module] if standby else [entry.module]
         with open(entry.log_path, mode) as log_file:
             return subprocess.Popen(
-                [sys.executable, "-m", entry.module, *entry.argv],
-                stdin=subprocess.DEVNULL,
+                [sys.executable, "-m", *run, *entry.argv],
+                stdin=subprocess.PIPE if standby else subprocess.DEVNULL,
                 stdout=log_file,
                 stderr=subprocess.STDOUT,
                 env=full_env,
@@ -379,13 +390,63 @@ class ProcessGroup:
             raise KeyError(f"{name!r} is a CAN bus, not a process")
         if entry.proc.poll() is None:
             raise RuntimeError(f"{name} (pid {entry.proc.pid}) is still running")
+        standby, entry.standby = entry.standby, None
+        how = "its standby" if standby is not None else ""
         with open(entry.log_path, "ab") as log_file:
-            log_file.write(f"\n--- restarted by slipgrip up: {note or 'restart'} ---\n".encode())
-        entry.proc = self._popen(entry, "ab")
+            log_file.write(f"\n--- restarted by slipgrip up: {note or 'restart'}"
+                           f"{', ' + how if how else ''} ---\n".encode())
         with self._alive_lock:
             self._alive.discard(name)  # until its new token is seen
-        log.info("restarted %s (pid %s): %s", name, entry.proc.pid, note)
+        entry.proc = self._wake(entry, standby) if standby is not None else None
+        if entry.proc is None:
+            entry.proc = self._popen(entry, "ab")
+            how = ""
+        log.info("restarted %s (pid %s%s): %s", name, entry.proc.pid, f", {how}" if how else "", note)
         return entry.proc.pid
+
+    def start_standby(self, name: str) -> int | None:
+        """Start a standby of process ``name``: ``common.standby`` with its command, which
+        does the imports now and waits; the next ``restart(name)`` wakes it instead of
+        starting a new interpreter (a restart's start-up without its imports: the
+        estimator's is most of its 1.2-1.6 s of CPU). Its output goes to the process's
+        log. Returns its pid, or None if ``name`` has a live standby already or is not
+        running. One standby per process; ``stop_all`` stops it. Raises KeyError for
+        an unknown name, RuntimeError if the group is closed."""
+        if self._closed:
+            raise RuntimeError("this ProcessGroup is closed")
+        entry = self._entry(name)
+        if entry.proc is None or entry.log_path is None:
+            raise KeyError(f"{name!r} is a CAN bus, not a process")
+        if entry.proc.poll() is not None:
+            return None
+        if entry.standby is not None:
+            if entry.standby.poll() is None:
+                return None
+            log.warning("the standby of %s (pid %s) had exited with code %s; starting another",
+                        name, entry.standby.pid, entry.standby.returncode)
+        entry.standby = self._popen(entry, "ab", standby=True)
+        log.info("standby of %s started (pid %s)", name, entry.standby.pid)
+        return entry.standby.pid
+
+    def standby(self, name: str) -> subprocess.Popen[bytes] | None:
+        """The standby of process ``name`` (running or not), None if it has none."""
+        return self._entry(name).standby
+
+    @staticmethod
+    def _wake(entry: _Entry, standby: subprocess.Popen[bytes]) -> subprocess.Popen[bytes] | None:
+        """Tell ``standby`` to become ``entry``'s service; None if it cannot be (it had
+        exited: the caller starts the process afresh)."""
+        assert standby.stdin is not None
+        if standby.poll() is None:
+            try:
+                standby.stdin.write(STANDBY_GO + b"\n")
+                standby.stdin.close()
+                return standby
+            except OSError:  # it exited just now
+                pass
+        log.warning("the standby of %s (pid %s) had exited with code %s: started afresh",
+                    entry.name, standby.pid, standby.wait())
+        return None
 
     def can_server(self, name: str) -> LoopbackCanServer:
         """Start a loopback CAN bus (python-can-remote server on 127.0.0.1) named
@@ -533,6 +594,7 @@ class ProcessGroup:
         codes: dict[str, int | None] = {}
         for entry in reversed(self._entries):
             try:
+                self._stop_standby(entry)
                 if entry.proc is not None:
                     codes[entry.name] = self._stop_entry(entry, timeout_s)
                 elif entry.can is not None:
@@ -549,6 +611,25 @@ class ProcessGroup:
                 session.close()
             except Exception:
                 log.exception("closing the zenoh session failed")
+
+    @staticmethod
+    def _stop_standby(entry: _Entry) -> None:
+        """A standby has nothing to clean up: the end of its stdin lets it go (it exits
+        0 once its imports are done), SIGTERM ends it during them."""
+        standby, entry.standby = entry.standby, None
+        if standby is None:
+            return
+        with contextlib.suppress(OSError):
+            assert standby.stdin is not None
+            standby.stdin.close()
+        for stop in (None, standby.terminate, standby.kill):
+            if stop is not None:
+                with contextlib.suppress(ProcessLookupError):
+                    stop()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                standby.wait(timeout=STANDBY_STOP_S)
+                return
+        log.error("the standby of %s (pid %s) could not be reaped", entry.name, standby.pid)
 
     @staticmethod
     def _stop_entry(entry: _Entry, timeout_s: float) -> int | None:

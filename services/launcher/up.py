@@ -81,8 +81,31 @@ def _build_parser() -> argparse.ArgumentParser:
                         help="niceness of every process it starts (default %(default)s: ahead of "
                         "the machine's other work; needs CAP_SYS_NICE or RLIMIT_NICE, else they run "
                         "at normal priority with a warning; 0: off)")
+    parser.add_argument("--standby", type=_names, default=DEFAULT_STANDBY, metavar="NAMES",
+                        help="services (comma-separated) kept with a standby, a process with its "
+                        "imports done that a restart wakes instead of starting afresh (default "
+                        f"{','.join(DEFAULT_STANDBY)}; 'none': no standby; docs/faults.md)")
     parser.add_argument("--list", action="store_true", help="print what would run, start nothing")
     return parser
+
+
+def _names(text: str) -> tuple[str, ...]:
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    return () if names == ("none",) else names
+
+
+#: the services ``slipgrip up`` keeps a standby of (``--standby``): the estimator, whose
+#: start-up is mostly imports (numpy, OpenCV, numba's kernels: about 1 s of CPU), so
+#: that its restart during a hold gives valid estimates again within 2 s on a busy
+#: machine (docs/faults.md). A standby costs its imports' memory (the estimator's:
+#: some 150 MB) and their CPU once, after the rig is up
+DEFAULT_STANDBY: tuple[str, ...] = ("estimator",)
+#: a standby is started only after every service has been alive this long (at start-up
+#: and after each restart), one at a time, so that its imports do not take CPU from a
+#: rig that is starting or recovering
+STANDBY_SETTLE_S = 3.0
+#: standbys of a service that exit on their own (an import that fails) before it gives up
+STANDBY_MAX_FAILURES = 3
 
 
 def _niceness(text: str) -> int:
@@ -198,10 +221,52 @@ def _start_scenario(group: ProcessGroup, plan: list[ComposeService], timeout_s: 
         watch.close()
 
 
-def _supervise(group: ProcessGroup, plan: list[ComposeService], stop: StopRequest) -> bool:
+class _Standbys:
+    """Keeps a standby (``ProcessGroup.start_standby``) of each of ``names``: one at a
+    time, only when every service of the rig has been alive for ``STANDBY_SETTLE_S``."""
+
+    def __init__(self, group: ProcessGroup, names: set[str], services: set[str]) -> None:
+        self._group = group
+        self._names = sorted(names)
+        self._services = services
+        self._due_s = time.monotonic() + STANDBY_SETTLE_S
+        self._failures = dict.fromkeys(self._names, 0)
+
+    def settle(self) -> None:
+        """Something restarted or is not alive: wait before the next standby."""
+        self._due_s = time.monotonic() + STANDBY_SETTLE_S
+
+    def poll(self, alive: set[str]) -> None:
+        if not self._services <= alive:
+            self.settle()
+            return
+        if time.monotonic() < self._due_s:
+            return
+        for name in self._names:
+            standby = self._group.standby(name)
+            if standby is not None and standby.poll() is None:
+                continue
+            if standby is not None and standby.returncode != 0:
+                self._failures[name] += 1
+                if self._failures[name] == STANDBY_MAX_FAILURES:
+                    print(f"  {name:<12} no more standbys: {STANDBY_MAX_FAILURES} exited with code "
+                          f"{standby.returncode}; see {self._group.log_path(name)}", flush=True)
+            if self._failures[name] >= STANDBY_MAX_FAILURES or self._group.returncode(name) is not None:
+                continue
+            pid = self._group.start_standby(name)
+            if pid is not None:
+                print(f"  {name:<12} standby started (pid {pid})", flush=True)
+                self.settle()  # the next one after this one's imports
+                return
+
+
+def _supervise(
+    group: ProcessGroup, plan: list[ComposeService], stop: StopRequest, standby: tuple[str, ...] = ()
+) -> bool:
     """Apply the plan's restart policies until ``stop``; whether a process was left
     down after a failure (exit code not 0, or restarts given up). Prints a line for
-    each exit and restart, and when a restarted service is alive again."""
+    each exit and restart, and when a restarted service is alive again. Keeps a
+    standby of each service named in ``standby`` that the plan runs."""
     policies = {
         (ROUTER if s.role == "router" else s.name): s.restart for s in plan if s.role != "can-bus"
     }
@@ -209,17 +274,24 @@ def _supervise(group: ProcessGroup, plan: list[ComposeService], stop: StopReques
     held = _held_sim(plan)
     supervisor = Supervisor(group, policies, lambda line: print(line, flush=True))
     counted = dict(supervisor.restart_counts)
+    standbys = _Standbys(group, set(standby) & services, services)
     awaiting: set[str] = set()
     wait_s = 0.0
     while not stop.wait(wait_s):
+        waiting = {name: sb.pid for name in standby if name in services and (sb := group.standby(name))}
         wait_s = supervisor.poll()
         for name, count in supervisor.restart_counts.items():
             if count != counted[name]:
                 counted[name] = count
+                standbys.settle()
                 if name in services:
                     awaiting.add(name)
+                if waiting.get(name) == group.process(name).pid:
+                    print(f"  {name:<12} woke its standby (pid {waiting[name]})", flush=True)
+        alive = group.alive()
+        standbys.poll(alive)
         if awaiting:
-            for name in sorted(awaiting & group.alive()):
+            for name in sorted(awaiting & alive):
                 awaiting.discard(name)
                 print(f"  {name:<12} alive again (pid {group.process(name).pid})", flush=True)
                 if held is not None and name == held.name:  # a new world: start its clock
@@ -244,9 +316,14 @@ def main(argv: list[str] | None = None) -> int:
     env = {**os.environ, "SLIPGRIP_RIG": args.rig}
     try:
         keys.prefix(args.rig)
-        plan = select_services(compose_services(load_compose(path, env), str(path)), args.profile, args.services)
+        every = compose_services(load_compose(path, env), str(path))
+        plan = select_services(every, args.profile, args.services)
     except (ComposeError, ValueError) as err:
         print(f"slipgrip up: {err}", file=sys.stderr)
+        return 2
+    unknown = set(args.standby) - {s.name for s in every if s.role == "service"}
+    if unknown:
+        print(f"slipgrip up: --standby {','.join(sorted(unknown))}: no such service in {path}", file=sys.stderr)
         return 2
     if args.list:
         for s in plan:
@@ -304,7 +381,7 @@ def main(argv: list[str] | None = None) -> int:
             _start_scenario(group, plan, args.timeout_s)
         starting = False
         print("slipgrip up: all alive; Ctrl-C (SIGINT) or SIGTERM stops them", flush=True)
-        failed = _supervise(group, plan, stop) or failed
+        failed = _supervise(group, plan, stop, args.standby) or failed
     except ServiceStartError as err:
         failed = True
         print(f"slipgrip up: {err}", file=sys.stderr, flush=True)

@@ -58,6 +58,7 @@ def test_a_child_is_named_after_its_exec(tmp_path: Path) -> None:
 def test_process_names() -> None:
     assert process_name(["/v/bin/python", "-m", "services.force", "--rate-hz", "500"]) == "force"
     assert process_name(["/v/bin/python", "-m", "common.transport", "--listen", "x"]) == "router"
+    assert process_name(["/v/bin/python", "-m", "common.standby", "services.estimator", "--rig", "r"]) == "estimator"
     assert process_name(["/v/bin/python", "-m", "can_remote", "-i", "virtual"]) == "can-bus"
     assert process_name(["/v/bin/slipgrip", "demo"]) == "slipgrip"
     assert process_name(["/usr/bin/python3", "-c", "pass"]) == "-c"

@@ -23,6 +23,7 @@ import pytest
 import zenoh
 
 from common.messages import CurrentCommand, MotorState, SimTruth, SlipEstimate, Wrench, decode
+from common.standby import STANDBY_READY
 from common.transport import zenoh_config
 from tests.conftest import ProcessManager, loopback_config, wait_until
 
@@ -198,9 +199,14 @@ def test_the_estimator_killed_in_a_hold_takes_up_its_template_and_the_grip_stays
 ) -> None:
     """Issue 13: valid estimates again after the restart (within 2 s of the kill is the
     target: the time is printed, not asserted), no change of grip beyond 5 %, no gross slip."""
+    log = tmp_path / "logs" / "estimator.log"
     with _held(processes, tmp_path, rig_name) as (up, rig):
+        # the standby that slipgrip up keeps of the estimator, its imports done
+        up.wait_for_output("estimator    standby started", timeout_s=60)
+        wait_until(lambda: STANDBY_READY in log.read_text(), 60.0, 0.05, "the standby's imports")
         grip_before = [t.grip_force_n for _, t in rig.since(rig.truths, time.monotonic() - 0.5)]
         killed = _kill(up, "estimator")
+        up.wait_for_output("estimator    woke its standby", timeout_s=60)
         up.wait_for_output("estimator    alive again", timeout_s=60)
         alive_again = time.monotonic()
         # 0.3 s after the kill: the killed process's last estimates still in flight are
@@ -228,4 +234,5 @@ def test_the_estimator_killed_in_a_hold_takes_up_its_template_and_the_grip_stays
     assert change <= 0.05
     assert not any(t.gross_slip for _, t in truths)
     assert max(t.phi for _, t in truths) < 0.5
-    assert "template taken up from" in (tmp_path / "logs" / "estimator.log").read_text()
+    assert "template taken up from" in log.read_text()
+    assert "attaching" in log.read_text().split("its standby ---", 1)[1]

@@ -1,0 +1,116 @@
+"""A standby (``common.standby``, ``ProcessGroup.start_standby``): real processes. A
+restart wakes the standby, which runs the module as ``python -m`` would, with the same
+arguments, in the standby's process, its imports not done again; a standby that died is
+replaced by a fresh start; stopping the group stops a waiting standby."""
+
+from __future__ import annotations
+
+import os
+import signal
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from common.standby import STANDBY_READY, woken_since
+from services.launcher import ProcessGroup
+from services.launcher.group import REPO
+from tests.conftest import wait_until
+
+_LIB = """\
+import os
+print(f"lib imported in {os.getpid()}", flush=True)
+"""
+_MAIN = """\
+import os
+import signal
+import sys
+
+import standby_probe_lib  # noqa: F401  (its import is what a standby does ahead)
+
+from common.standby import woken_since
+
+
+def main() -> int:
+    woken = woken_since()
+    print(f"main in {os.getpid()} argv {sys.argv[1:]} stdin {os.readlink('/proc/self/fd/0')} "
+          f"standby {woken is not None}", flush=True)
+    signal.sigwait({signal.SIGTERM, signal.SIGINT})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+"""
+
+
+@pytest.fixture
+def group(tmp_path: Path) -> ProcessGroup:
+    (tmp_path / "standby_probe_lib.py").write_text(_LIB)
+    (tmp_path / "standby_probe.py").write_text(textwrap.dedent(_MAIN))
+    g = ProcessGroup(log_dir=tmp_path / "logs")
+    env = {"PYTHONPATH": os.pathsep.join([str(REPO), str(tmp_path)])}
+    g.start("probe", "standby_probe", ["--x", "1"], zenoh=False, env=env)
+    g.wait_log("probe", "main in")
+    yield g
+    g.close()
+
+
+def _log(group: ProcessGroup) -> str:
+    return group.log_path("probe").read_text()
+
+
+def _kill(group: ProcessGroup) -> None:
+    group.process("probe").send_signal(signal.SIGKILL)
+    wait_until(lambda: group.returncode("probe") is not None, timeout_s=10)
+
+
+def test_a_restart_wakes_the_standby_which_runs_the_module_without_importing_again(
+    group: ProcessGroup,
+) -> None:
+    standby_pid = group.start_standby("probe")
+    assert standby_pid is not None
+    assert group.start_standby("probe") is None  # one standby at a time
+    wait_until(lambda: STANDBY_READY in _log(group), timeout_s=20)
+    assert f"lib imported in {standby_pid}" in _log(group)
+    _kill(group)
+
+    assert group.restart("probe", "test") == standby_pid
+    expected = f"main in {standby_pid} argv ['--x', '1'] stdin /dev/null standby True"
+    wait_until(lambda: expected in _log(group), timeout_s=20)
+    log = _log(group)
+    assert log.count(f"lib imported in {standby_pid}") == 1  # not imported again
+    assert "--- restarted by slipgrip up: test, its standby ---" in log
+    assert group.standby("probe") is None  # used up
+    assert group.returncode("probe") is None
+
+
+def test_a_dead_standby_gives_way_to_a_fresh_start(group: ProcessGroup) -> None:
+    standby_pid = group.start_standby("probe")
+    assert standby_pid is not None
+    wait_until(lambda: STANDBY_READY in _log(group), timeout_s=20)
+    os.kill(standby_pid, signal.SIGKILL)
+    _kill(group)
+
+    pid = group.restart("probe", "test")
+    assert pid != standby_pid
+    wait_until(
+        lambda: f"main in {pid} argv ['--x', '1'] stdin /dev/null standby False" in _log(group),
+        timeout_s=20,
+    )
+    assert f"lib imported in {pid}" in _log(group)
+
+
+def test_stopping_the_group_stops_a_waiting_standby(group: ProcessGroup) -> None:
+    assert group.start_standby("probe") is not None
+    standby = group.standby("probe")
+    assert standby is not None
+    wait_until(lambda: STANDBY_READY in _log(group), timeout_s=20)
+    codes = group.stop_all()
+    assert standby.poll() == 0  # let go by the end of its stdin, nothing run
+    assert set(codes) == {"probe"}
+    assert "main in" not in _log(group).split(STANDBY_READY, 1)[1]
+
+
+def test_woken_since_is_none_outside_a_standby() -> None:
+    assert woken_since() is None
