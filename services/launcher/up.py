@@ -94,12 +94,14 @@ def _names(text: str) -> tuple[str, ...]:
     return () if names == ("none",) else names
 
 
-#: the services ``slipgrip up`` keeps a standby of (``--standby``): the estimator, whose
-#: start-up is mostly imports (numpy, OpenCV, numba's kernels: about 1 s of CPU), so
-#: that its restart during a hold gives valid estimates again within 2 s on a busy
-#: machine (docs/faults.md). A standby costs its imports' memory (the estimator's:
-#: some 150 MB) and their CPU once, after the rig is up
-DEFAULT_STANDBY: tuple[str, ...] = ("estimator",)
+#: the services ``slipgrip up`` keeps a standby of (``--standby``), in the order they are
+#: started: the control loop's, whose restart during a hold must close the loop again
+#: within 2 s on a busy machine (docs/faults.md). A restart's start-up is mostly
+#: imports: the estimator's 1.3 s of CPU (numpy, OpenCV, numba's kernels), the force
+#: service's, the motor's and the controller's 0.35-0.6 s; a restarted process gets that
+#: at 15-25 % of a core beside the rig. A standby costs its imports' memory (162, 46,
+#: 50 and 38 MB) and their CPU once, after the rig is up
+DEFAULT_STANDBY: tuple[str, ...] = ("estimator", "force", "motor", "controller")
 #: a standby is started only after every service has been alive this long (at start-up
 #: and after each restart), one at a time, so that its imports do not take CPU from a
 #: rig that is starting or recovering
@@ -223,11 +225,12 @@ def _start_scenario(group: ProcessGroup, plan: list[ComposeService], timeout_s: 
 
 class _Standbys:
     """Keeps a standby (``ProcessGroup.start_standby``) of each of ``names``: one at a
-    time, only when every service of the rig has been alive for ``STANDBY_SETTLE_S``."""
+    time, in that order, only when every service of the rig has been alive for
+    ``STANDBY_SETTLE_S``."""
 
-    def __init__(self, group: ProcessGroup, names: set[str], services: set[str]) -> None:
+    def __init__(self, group: ProcessGroup, names: list[str], services: set[str]) -> None:
         self._group = group
-        self._names = sorted(names)
+        self._names = names
         self._services = services
         self._due_s = time.monotonic() + STANDBY_SETTLE_S
         self._failures = dict.fromkeys(self._names, 0)
@@ -274,7 +277,7 @@ def _supervise(
     held = _held_sim(plan)
     supervisor = Supervisor(group, policies, lambda line: print(line, flush=True))
     counted = dict(supervisor.restart_counts)
-    standbys = _Standbys(group, set(standby) & services, services)
+    standbys = _Standbys(group, [name for name in standby if name in services], services)
     awaiting: set[str] = set()
     wait_s = 0.0
     while not stop.wait(wait_s):

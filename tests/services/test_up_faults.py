@@ -139,6 +139,14 @@ def _held(processes: ProcessManager, tmp_path: Path, rig_name: str) -> Iterator[
     assert up.stop(signal.SIGINT, timeout_s=60) == 0, up.output()
 
 
+def _standby_ready(up: Any, tmp_path: Path, service: str) -> None:
+    """Wait for the standby that ``slipgrip up`` keeps of ``service`` to have its imports
+    done (the default ``--standby``: the control loop's services, one at a time)."""
+    up.wait_for_output(f"{service:<12} standby started", timeout_s=90)
+    log = tmp_path / "logs" / f"{service}.log"
+    wait_until(lambda: STANDBY_READY in log.read_text(), 60.0, 0.05, f"the {service} standby's imports")
+
+
 def _kill(up: Any, service: str) -> float:
     """SIGKILL a service of ``up`` by the pid it printed; returns when (monotonic)."""
     alive = re.search(rf"{service} +alive \(pid (\d+)\)", up.output())
@@ -153,9 +161,11 @@ def test_the_force_service_killed_in_a_hold_is_restarted_and_keeps_the_load(
     processes: ProcessManager, tmp_path: Path, rig_name: str
 ) -> None:
     with _held(processes, tmp_path, rig_name) as (up, rig):
+        _standby_ready(up, tmp_path, "force")
         with rig.lock:
             before = rig.wrenches[-1][1]
         killed = _kill(up, "force")
+        up.wait_for_output("force        woke its standby", timeout_s=60)
         up.wait_for_output("force        alive again", timeout_s=60)
 
         def resumed() -> list[tuple[float, Wrench]]:
@@ -201,9 +211,7 @@ def test_the_estimator_killed_in_a_hold_takes_up_its_template_and_the_grip_stays
     target: the time is printed, not asserted), no change of grip beyond 5 %, no gross slip."""
     log = tmp_path / "logs" / "estimator.log"
     with _held(processes, tmp_path, rig_name) as (up, rig):
-        # the standby that slipgrip up keeps of the estimator, its imports done
-        up.wait_for_output("estimator    standby started", timeout_s=60)
-        wait_until(lambda: STANDBY_READY in log.read_text(), 60.0, 0.05, "the standby's imports")
+        _standby_ready(up, tmp_path, "estimator")
         grip_before = [t.grip_force_n for _, t in rig.since(rig.truths, time.monotonic() - 0.5)]
         killed = _kill(up, "estimator")
         up.wait_for_output("estimator    woke its standby", timeout_s=60)

@@ -41,7 +41,7 @@ from common.runtime import DEFAULT_QUEUE_BYTES, query
 from services.recorder.mcapio import read_metadata
 from services.recorder.recorder import RecorderConfig
 from tests.conftest import ProcessManager, ServiceProcess, children, rss_mb, wait_until
-from tests.services.test_up_faults import HOLD_N, _held, _kill, _Rig
+from tests.services.test_up_faults import HOLD_N, _held, _kill, _Rig, _standby_ready
 
 POISON = msgpack.packb({"v": 1, "seq": 0, "stamp_ns": -1})
 #: the rig's keys and who puts each (common.access: the zenoh user it may be put as)
@@ -131,11 +131,13 @@ def test_the_motor_service_killed_in_a_hold_is_restarted_and_takes_over_the_hold
     restarts the service; the new master takes over the enabled drive without a step."""
     with _held(processes, tmp_path, rig_name) as (up, rig):
         recorder = _recorder_pid(up)
+        _standby_ready(up, tmp_path, "motor")
         with rig.lock:
             held = rig.truths[-1][1].grip_force_n  # the grip at the kill (it may still be rising)
         with rig.lock:
             state_seq = _newest_seq(rig.states)
         killed = _kill(up, "motor")
+        up.wait_for_output("motor        woke its standby", timeout_s=60)
         alive_again = _alive_again(up, "motor")
         state_back = _wait_for(lambda: _first_new(rig.since(rig.states, killed), state_seq), 30.0, 0.02,
                                 "motor/state from the restarted motor service")  # fmt: skip
@@ -168,11 +170,13 @@ def test_the_controller_killed_in_a_hold_resumes_from_the_grip_the_drive_holds(
     with ``hold``); the restarted one starts from ``motor/state``: the grip within 5 %."""
     with _held(processes, tmp_path, rig_name) as (up, rig):
         recorder = _recorder_pid(up)
+        _standby_ready(up, tmp_path, "controller")
         with rig.lock:
             held = rig.truths[-1][1].grip_force_n  # the grip at the kill (it may still be rising)
         with rig.lock:
             command_seq = _newest_seq(rig.commands)
         killed = _kill(up, "controller")
+        up.wait_for_output("controller   woke its standby", timeout_s=60)
         alive_again = _alive_again(up, "controller")
         command_back = _wait_for(lambda: _first_new(rig.since(rig.commands, killed), command_seq), 30.0,
                                   0.02, "a command from the restarted controller")  # fmt: skip
