@@ -282,6 +282,9 @@ class Calibration:
     force_unit: int = table.FORCE_UNIT_N
     torque_unit: int = table.TORQUE_UNIT_NM
     _si_per_count: np.ndarray = field(init=False, repr=False, compare=False)
+    #: ``inv(matrix)``, made by the first :meth:`gauges_for` (a singular matrix is a
+    #: valid readout until then): one matrix-vector product a call instead of a solve
+    _inverse: np.ndarray | None = field(init=False, repr=False, compare=False, default=None)
 
     def __post_init__(self) -> None:
         matrix = np.asarray(self.matrix, dtype=np.float64)
@@ -310,7 +313,9 @@ class Calibration:
         self, gauges: Sequence[float] | np.ndarray, bias: Sequence[float] | np.ndarray
     ) -> np.ndarray:
         """``[fx, fy, fz, tx, ty, tz]`` in N and N*m: matrix x (gauges - bias) / counts."""
-        delta = np.asarray(gauges, dtype=np.float64) - np.asarray(bias, dtype=np.float64)
+        if type(bias) is not np.ndarray or bias.dtype != np.float64:
+            bias = np.asarray(bias, dtype=np.float64)  # (the force service's is already one)
+        delta = np.asarray(gauges, dtype=np.float64) - bias
         result: np.ndarray = (self.matrix @ delta) * self._si_per_count
         return result
 
@@ -320,7 +325,11 @@ class Calibration:
         Raises ``numpy.linalg.LinAlgError`` for a singular matrix.
         """
         counts = np.asarray(wrench_si, dtype=np.float64) / self._si_per_count
-        result: np.ndarray = np.linalg.solve(self.matrix, counts)
+        inverse = self._inverse
+        if inverse is None:
+            inverse = np.linalg.inv(self.matrix)
+            object.__setattr__(self, "_inverse", inverse)
+        result: np.ndarray = inverse @ counts
         return result
 
     def one_count_si(self) -> np.ndarray:

@@ -35,7 +35,9 @@ from __future__ import annotations
 
 import argparse
 import logging
+import operator
 import signal
+import struct
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -58,6 +60,9 @@ ForceSource = Callable[[float], Sequence[float]]
 #: Opcodes on which the board only replies (second and third frames of READ_SG
 #: and READ_MATRIX): a frame there is not a request.
 _REPLY_ONLY_OPCODES = frozenset({Opcode.READ_SG_B, Opcode.READ_MATRIX_B, Opcode.READ_MATRIX_C})
+#: Standard normals of the gauge noise drawn from the generator at a time (1,000
+#: requests' worth at 6 a request).
+_NORMAL_BATCH = 6000
 #: A hook that may drop, alter or add reply frames (tests: missing replies,
 #: wrong lengths, stray IDs); gets the request and the replies, returns what to send.
 ReplyFilter = Callable[[can.Message, list[can.Message]], list[can.Message]]
@@ -163,6 +168,14 @@ class SimulatedNetCanOem:
         cfg = self.config
         self._bus = bus
         self._ids = protocol.sensor_ids(cfg.base_id)
+        sg = table.READ_SG
+        self._sg_layout = tuple(
+            (protocol.can_id(cfg.base_id, opcode), struct.Struct(fmt), operator.itemgetter(*order))
+            for opcode, fmt, order in zip(
+                sg.reply_opcodes, sg.reply_formats, (table.SG_ORDER_REPLY_1, table.SG_ORDER_REPLY_2),
+                strict=True,
+            )
+        )
         self._counts_supported = cfg.firmware.reports_counts_per_unit
         counts_force = (
             cfg.counts_per_force if self._counts_supported else table.DEFAULT_COUNTS_PER_UNIT
@@ -178,7 +191,10 @@ class SimulatedNetCanOem:
         self._offset = np.asarray(cfg.offset_counts, dtype=np.float64)
         if self._offset.shape != (6,):
             raise ValueError(f"offset_counts needs 6 values, got {len(cfg.offset_counts)}")
+        self._offset_list: list[float] = self._offset.tolist()
         self._rng = np.random.default_rng(cfg.seed)
+        self._normal_batch: list[float] = []
+        self._normal_next = 0
         self.source: ForceSource = source or constant((0.0,) * 6)
         self.reply_filter = reply_filter
         self.status = 0
@@ -200,12 +216,48 @@ class SimulatedNetCanOem:
     # --- answering ----------------------------------------------------------------
 
     def gauges_for(self, wrench_si: Sequence[float]) -> tuple[int, ...]:
-        """The gauge counts the board reports for a wrench (N, N*m), noise included."""
-        raw = self._offset + self.calibration.gauges_for(_six(wrench_si))
-        if self.config.noise_counts > 0:
-            raw = raw + self._rng.normal(0.0, self.config.noise_counts, 6)
-        clipped = np.clip(np.rint(raw), -32768, 32767)
-        return tuple(int(v) for v in clipped)
+        """The gauge counts the board reports for a wrench (N, N*m), noise included:
+        ``offset + inverse map + N(0, noise)``, rounded half to even and saturated to
+        signed 16 bits."""
+        # Six values in Python floats, not numpy calls on 6-vectors (a few us each):
+        # the same IEEE operations in the same order as the array expression
+        # ``offset + gauges + (0.0 + noise * z)`` with z the generator's standard
+        # normals (what ``normal(0.0, noise, 6)`` draws), hence the same counts.
+        if len(wrench_si) != 6:
+            wrench_si = _six(wrench_si)
+        deltas = self.calibration.gauges_for(wrench_si).tolist()
+        noise = self.config.noise_counts
+        if noise > 0:
+            z = self._normals(6)
+            raw = [o + d + (0.0 + noise * n) for o, d, n in zip(self._offset_list, deltas, z, strict=True)]
+        else:
+            raw = [o + d for o, d in zip(self._offset_list, deltas, strict=True)]
+        # round() as numpy's rint (half to even); a NaN raises ValueError as int() did
+        return tuple([-32768 if v < -32768.0 else 32767 if v > 32767.0 else round(v) for v in raw])
+
+    def _normals(self, n: int) -> list[float]:
+        """The next ``n`` standard normals of the board's generator, drawn in batches
+        (one call a batch): the same stream as ``n`` at a time."""
+        start = self._normal_next
+        if start + n > len(self._normal_batch):
+            self._normal_batch = self._normal_batch[start:] + self._rng.standard_normal(
+                _NORMAL_BATCH
+            ).tolist()
+            start = 0
+        self._normal_next = start + n
+        return self._normal_batch[start : start + n]
+
+    def _encode_sg(self, status: int, gauges: tuple[int, ...]) -> list[can.Message]:
+        """:func:`protocol.encode_sg` of this board's base ID, its IDs, formats and
+        gauge orders taken once (500 requests a second: its per-call ID checks and
+        format lookups were a fifth of the request's CPU)."""
+        (id_1, layout_1, order_1), (id_2, layout_2, order_2) = self._sg_layout
+        return [
+            can.Message(arbitration_id=id_1, data=layout_1.pack(status, *order_1(gauges)),
+                        is_extended_id=False),
+            can.Message(arbitration_id=id_2, data=layout_2.pack(*order_2(gauges)),
+                        is_extended_id=False),
+        ]
 
     def handle(self, msg: can.Message) -> list[can.Message]:
         """The reply frames to one received frame (empty for frames not for us)."""
@@ -243,7 +295,7 @@ class SimulatedNetCanOem:
         if opcode == Opcode.READ_SG:
             self.sg_requests += 1
             wrench = self.source(time.time())
-            return protocol.encode_sg(base, self.status, self.gauges_for(wrench))
+            return self._encode_sg(self.status, self.gauges_for(wrench))
         if opcode == Opcode.READ_MATRIX:
             (axis,) = values
             if axis > 5:

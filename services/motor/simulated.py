@@ -159,6 +159,9 @@ class SimulatedEpos4:
         self._network = network
         self._lock = threading.RLock()
         od = build_object_dictionary(self.config.node_id)
+        self._vars: dict[tuple[int, int], ODVariable] = {}
+        # the value of an object never written, from the dictionary (fixed once built)
+        self._unwritten: dict[tuple[int, int], Any] = {}
         self._set_motor_defaults(od)
         self.node = canopen.LocalNode(self.config.node_id, od)
         self.node.add_read_callback(self._on_read)
@@ -565,21 +568,44 @@ class SimulatedEpos4:
 
     # --- object access -----------------------------------------------------------------
     def _var(self, index: int, subindex: int) -> ODVariable:
-        return _od_var(self.node.object_dictionary, index, subindex)
+        # the dictionary's layout is fixed once the node exists: looked up once
+        key = (index, subindex)
+        var = self._vars.get(key)
+        if var is None:
+            var = self._vars[key] = _od_var(self.node.object_dictionary, index, subindex)
+        return var
 
     def _raw(self, index: int, subindex: int, override: tuple[int, int, bytes] | None = None
              ) -> Any:
         """The stored value of an object, ``override`` = (index, subindex, data)
-        standing for a write not yet stored."""
+        standing for a write not yet stored. Only for stored objects (no process
+        value of :meth:`_live`): what ``LocalNode.get_data`` gives for them, its
+        written value, else the EDS's, without its walk through the read callbacks
+        (a SYNC period reads a dozen objects)."""
+        data: bytes | None
         if override is not None and override[:2] == (index, subindex):
             data = override[2]
         else:
-            data = self.node.get_data(index, subindex)
+            data = self.node.data_store.get(index, {}).get(subindex)
+            if data is None:  # never written: the EDS's ParameterValue or DefaultValue
+                key = (index, subindex)
+                if key not in self._unwritten:
+                    self._unwritten[key] = self._var(index, subindex).decode_raw(
+                        self.node.get_data(index, subindex))
+                return self._unwritten[key]
         return self._var(index, subindex).decode_raw(data)
+
+    def _read(self, index: int, subindex: int) -> bytes:
+        """``LocalNode.get_data`` of any object (``_on_read`` is its one read callback),
+        with the variable looked up once."""
+        with self._lock:
+            live = self._live(index, subindex)
+            if live is not None:
+                return self._var(index, subindex).encode_raw(live)
+            return self.node.get_data(index, subindex)
 
     def _live(self, index: int, subindex: int) -> int | None:
         """Process values computed on read; None for stored objects."""
-        now = self._clock()
         if index == obj.STATUSWORD:
             self._advance()
             word = obj.STATE_BITS[self._state] | obj.Sw.REMOTE
@@ -595,8 +621,9 @@ class SimulatedEpos4:
             return round(self._velocity_rpm)
         if index == obj.CURRENT_ACTUAL_VALUES and subindex in (
                 obj.CURRENT_ACTUAL_AVERAGED_SUB, obj.CURRENT_ACTUAL_SUB):
-            return round(self._current_at(now) * 1000)
+            return round(self._current_at(self._clock()) * 1000)
         if index in (obj.TORQUE_ACTUAL_VALUE, obj.TORQUE_ACTUAL_VALUES):
+            now = self._clock()
             nominal_ma = self._raw(obj.MOTOR_DATA, obj.MOTOR_NOMINAL_CURRENT_SUB) or 1
             permille = round(self._current_at(now) * 1000 / nominal_ma * 1000)
             return max(-32768, min(32767, permille))
@@ -721,7 +748,7 @@ class SimulatedEpos4:
     def _pack_tpdo(self, tpdo: _PdoConfig) -> bytes:
         out = b""
         for index, subindex, bits in tpdo.mapping:
-            out += self.node.get_data(index, subindex)[: bits // 8]
+            out += self._read(index, subindex)[: bits // 8]
         return out
 
     def _send_tpdo(self, tpdo: _PdoConfig, data: bytes) -> None:

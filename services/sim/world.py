@@ -29,6 +29,7 @@ The simulator warns, once per crossing, when a/R exceeds 0.3 and carries on.
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 from dataclasses import dataclass, field
@@ -65,6 +66,8 @@ class LoadProfile:
     constant before the first and after the last."""
 
     points: tuple[tuple[float, float], ...]
+    #: the points' times, for :meth:`at`'s bisection
+    _times: tuple[float, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not self.points:
@@ -75,6 +78,7 @@ class LoadProfile:
         for t, f in self.points:
             if not (math.isfinite(t) and math.isfinite(f) and f >= 0):
                 raise ConfigError(f"load profile point {t}:{f}: need finite t and f >= 0")
+        object.__setattr__(self, "_times", tuple(times))
 
     @classmethod
     def parse(cls, text: str) -> LoadProfile:
@@ -109,10 +113,13 @@ class LoadProfile:
         pts = self.points
         if t_s <= pts[0][0]:
             return pts[0][1]
-        for (t0, f0), (t1, f1) in zip(pts, pts[1:], strict=False):
-            if t_s < t1:
-                return f0 if t1 == t0 else f0 + (f1 - f0) * (t_s - t0) / (t1 - t0)
-        return pts[-1][1]
+        # the first point later than t_s ends the segment (a long profile's thousands
+        # of points are not walked 1000 times a second)
+        i = bisect.bisect_right(self._times, t_s)
+        if i == len(pts):
+            return pts[-1][1]
+        (t0, f0), (t1, f1) = pts[i - 1], pts[i]
+        return f0 if t1 == t0 else f0 + (f1 - f0) * (t_s - t0) / (t1 - t0)
 
     def steps(self, min_change_n: float = 0.05) -> list[tuple[float, float, float]]:
         """The load changes as (start_s, end_s, new_load_n): segments where the load moves."""
@@ -183,9 +190,24 @@ class World:
 
     # -------------------------------------------------------------- derived state
     @property
-    def grip_force_n(self) -> float:
-        d = self.indentation_m
+    def indentation_m(self) -> float:
+        """The finger's indentation d, m (0 out of contact)."""
+        return self._indentation_m
+
+    @indentation_m.setter
+    def indentation_m(self, d: float) -> None:
+        # the grip follows the indentation: computed once here, not at every read
+        # (a physics step read it a dozen times)
+        self._indentation_m = d
+        self._grip_force_n = self._grip_for(d)
+
+    def _grip_for(self, d: float) -> float:
+        """Hertz: the grip force of an indentation ``d``, N."""
         return self._k_hertz * d**1.5 if d > 0 else 0.0
+
+    @property
+    def grip_force_n(self) -> float:
+        return self._grip_force_n
 
     @property
     def contact_radius_m(self) -> float:
@@ -225,28 +247,40 @@ class World:
         """Advance by ``dt_s`` with the motor current and the load held over the step."""
         if dt_s <= 0:
             return
-        self.load_n = max(load_n, 0.0)
+        self.load_n = load = max(load_n, 0.0)
         m = self.model
         motor_force = m.transmission.force_for_current_n(current_a)
         n = max(1, math.ceil(dt_s / MAX_SUBSTEP_S))
         h = dt_s / n
+        # The sub-steps on local variables (1000 steps of 4 a second in real time),
+        # the state written back after them: the same operations in the same order as
+        # on the attributes, so the same numbers to the bit.
+        damping, mass, mu, k_hertz = m.slider_damping_n_s_per_m, m.slider_mass_kg, m.mu, self._k_hertz
+        v, x, f_g = self.velocity_m_s, self.position_m, self._grip_force_n
+        slid = self._slid
         for _ in range(n):
             # slider: semi-implicit Euler (stable for the stiff contact at this step)
-            accel = (motor_force - self.grip_force_n - m.slider_damping_n_s_per_m * self.velocity_m_s) / m.slider_mass_kg
-            self.velocity_m_s += accel * h
-            self.position_m += self.velocity_m_s * h
-            self.indentation_m = max(self.position_m, 0.0)
-            self._friction(h)
-            self._slid = self._slid or self.sliding
+            accel = (motor_force - f_g - damping * v) / mass
+            v += accel * h
+            x += v * h
+            d = 0.0 if x < 0.0 else x  # max(x, 0.0), inline
+            f_g = k_hertz * d**1.5 if d > 0 else 0.0  # _grip_for(d), inline
+            if self.sliding or (load >= mu * f_g and load > 0):  # else _friction does nothing
+                self._friction(h, f_g)
+            slid = slid or self.sliding
+        self.velocity_m_s, self.position_m = v, x
+        self._indentation_m, self._grip_force_n = d, f_g
+        self._slid = slid
         if self.rows is not None:
             self._update_rows()
         self._slid = False
         self.time_s += dt_s
         self._check_validity()
 
-    def _friction(self, h: float) -> None:
+    def _friction(self, h: float, f_g: float) -> None:
+        """The object over one sub-step of ``h`` s at the grip ``f_g`` N: sticks, starts
+        to slide, slides or sticks again."""
         m = self.model
-        f_g = self.grip_force_n
         if not self.sliding:
             if self.load_n >= m.mu * f_g and self.load_n > 0:
                 self.sliding = True

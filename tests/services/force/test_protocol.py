@@ -344,3 +344,25 @@ def test_fuzz_status_names_cover_every_set_bit(word: int) -> None:
     names = protocol.status_names(word)
     assert protocol.status_word(*names) == word
     assert protocol.status_ok(word) == (word == 0)
+
+
+def test_wrench_si_is_the_plain_expression_for_any_bias() -> None:
+    cal = Calibration(MATRIX, 500_000, 2_000_000, force_unit=1, torque_unit=1)
+    gauges = (100, -50, 300, 20, -10, 5)
+    plain = (MATRIX @ (np.asarray(gauges, dtype=np.float64) - np.array([10.5, 10, 10, 10, 10, -3]))
+             ) * cal.si_per_count
+    for bias in (np.array([10.5, 10, 10, 10, 10, -3]), [10.5, 10, 10, 10, 10, -3],
+                 np.array([10.5, 10, 10, 10, 10, -3], dtype=np.float32)):
+        assert np.array_equal(cal.wrench_si(gauges, bias), plain)
+
+
+def test_gauges_for_is_the_inverse_map_and_a_singular_matrix_fails_only_there() -> None:
+    cal = Calibration(MATRIX, 500_000, 2_000_000, force_unit=1, torque_unit=1)
+    wrench = np.array([0.5, -2.0, 14.0, 0.01, -0.02, 0.003])
+    solved = np.linalg.solve(cal.matrix, wrench / cal.si_per_count)
+    assert np.allclose(cal.gauges_for(wrench), solved, rtol=1e-12, atol=0.0)
+    assert np.array_equal(cal.gauges_for(wrench), cal.gauges_for(tuple(wrench)))
+    singular = Calibration(np.ones((6, 6)), 1, 1)  # a readout that cannot be inverted
+    assert np.array_equal(singular.wrench_si([1] * 6, [0] * 6), np.full(6, 6.0))
+    with pytest.raises(np.linalg.LinAlgError):
+        singular.gauges_for(wrench)

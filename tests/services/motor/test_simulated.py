@@ -397,3 +397,45 @@ def test_current_loop_on_an_injected_clock_is_exactly_first_order(
         assert sim.actual_current_a == pytest.approx(start * math.exp(-1))
     finally:
         sim.stop()
+
+
+def _variables(od: canopen.ObjectDictionary) -> list[tuple[int, int]]:
+    out = []
+    for item in od.values():
+        for var in [item] if isinstance(item, canopen.objectdictionary.ODVariable) else item.values():
+            out.append((var.index, var.subindex))
+    return out
+
+
+def _outcome(fn: Callable[..., object], *args: object) -> object:
+    try:
+        return fn(*args)
+    except Exception as err:  # the same failure, if any, from both paths
+        return type(err), str(err)
+
+
+def _decoded(sim: SimulatedEpos4, index: int, subindex: int) -> object:
+    return sim._var(index, subindex).decode_raw(sim.node.get_data(index, subindex))
+
+
+def test_the_drive_reads_its_objects_as_local_node_get_data_does() -> None:
+    # the drive's own reads (its stored settings each SYNC, the TPDOs' process values)
+    # skip LocalNode.get_data's walk; they must give what it gives, written or not
+    sim = SimulatedEpos4(canopen.Network())
+    node = sim.node
+    live = {obj.STATUSWORD, obj.MODES_OF_OPERATION_DISPLAY, obj.POSITION_ACTUAL_VALUE,
+            obj.VELOCITY_ACTUAL_VALUE, obj.CURRENT_ACTUAL_VALUES, obj.TORQUE_ACTUAL_VALUE,
+            obj.TORQUE_ACTUAL_VALUES, obj.ERROR_CODE, obj.ERROR_REGISTER}
+    sim.set_shaft_motion(1.5, -20.0)
+    variables = _variables(node.object_dictionary)
+    for written in (False, True):
+        if written:
+            node.set_data(obj.MAX_TORQUE, 0, (700).to_bytes(2, "little"))
+            node.set_data(obj.QUICK_STOP_OPTION_CODE, 0, (6).to_bytes(2, "little", signed=True))
+        for index, subindex in variables:
+            assert _outcome(sim._read, index, subindex) == _outcome(
+                node.get_data, index, subindex), (hex(index), subindex)
+            if index not in live:
+                assert _outcome(sim._raw, index, subindex) == _outcome(
+                    _decoded, sim, index, subindex), (hex(index), subindex)
+    assert sim._raw(obj.MAX_TORQUE, 0) == 700 and sim._raw(obj.QUICK_STOP_OPTION_CODE, 0) == 6

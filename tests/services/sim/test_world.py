@@ -93,3 +93,84 @@ def test_settling_never_when_still_out_of_band_at_the_end():
     assert _settling(t, [0.4, 0.3, 0.21, 0.2], 0.0, 3.0, 0.2) == 1.0
     assert _settling(t, [0.4, 0.3, 0.25, 0.24], 0.0, 3.0, 0.2) is None
     assert _settling(t, [0.2, 0.2, 0.2, 0.2], 0.0, 3.0, 0.2) == 0.0
+
+
+def _plain_step(w: World, dt_s: float, current_a: float, load_n: float) -> None:
+    """World.step as it was written before its sub-steps moved to local variables
+    (f45c1a6): every quantity read from and written to the attributes. The reference
+    the fast step must equal to the bit."""
+    if dt_s <= 0:
+        return
+    w.load_n = max(load_n, 0.0)
+    m = w.model
+    motor_force = m.transmission.force_for_current_n(current_a)
+    n = max(1, math.ceil(dt_s / 2.5e-4))
+    h = dt_s / n
+    for _ in range(n):
+        accel = (motor_force - w.grip_force_n - m.slider_damping_n_s_per_m * w.velocity_m_s) / m.slider_mass_kg
+        w.velocity_m_s += accel * h
+        w.position_m += w.velocity_m_s * h
+        w.indentation_m = max(w.position_m, 0.0)
+        f_g = w.grip_force_n
+        if not w.sliding and w.load_n >= m.mu * f_g and w.load_n > 0:
+            w.sliding = True
+            w.gross_slip_events += 1
+        if w.sliding:
+            accel = (w.load_n - m.mu_k * f_g) / m.object_mass_kg
+            w.slip_velocity_m_s += accel * h
+            if w.slip_velocity_m_s <= 0.0:
+                w.slip_velocity_m_s = 0.0
+                if w.load_n < m.mu * f_g:
+                    w.sliding = False
+            w.slip_m += w.slip_velocity_m_s * h
+    w.time_s += dt_s
+
+
+def _state(w: World) -> tuple[object, ...]:
+    return (w.position_m, w.velocity_m_s, w.indentation_m, w.grip_force_n, w.slip_m,
+            w.slip_velocity_m_s, w.sliding, w.gross_slip_events, w.time_s, w.phi, w.wrench())
+
+
+def test_the_step_equals_the_plain_step_to_the_bit():
+    # steps of the real-time sim (1 ms, late ones, a stall), the grip pulsed so that
+    # the object slides, sticks and slides again, and out of contact (d = 0)
+    import random
+
+    rnd = random.Random(5)
+    fast, plain = World(RigModel(mu=0.5), 1e-3), World(RigModel(mu=0.5), 1e-3)
+    for i in range(6000):
+        dt = rnd.choice([0.001, 0.001, 0.0011, 0.0003, 0.0025, 0.0])
+        current = rnd.uniform(0.0, 3.0) if i % 500 < 250 else rnd.uniform(-0.5, 0.3)
+        load = max(0.0, 5 * math.sin(i / 700.0) + rnd.uniform(-0.5, 3.0))
+        fast.step(dt, current, load)
+        _plain_step(plain, dt, current, load)
+        assert _state(fast) == _state(plain), f"step {i}"
+    assert fast.gross_slip_events > 5 and fast.indentation_m >= 0.0
+
+
+def _plain_at(profile: LoadProfile, t_s: float) -> float:
+    """LoadProfile.at as a walk over the segments (before its bisection, f45c1a6)."""
+    pts = profile.points
+    if t_s <= pts[0][0]:
+        return pts[0][1]
+    for (t0, f0), (t1, f1) in zip(pts, pts[1:], strict=False):
+        if t_s < t1:
+            return f0 if t1 == t0 else f0 + (f1 - f0) * (t_s - t0) / (t1 - t0)
+    return pts[-1][1]
+
+
+def test_load_profile_at_equals_the_walk_over_its_segments():
+    import random
+
+    rnd = random.Random(1)
+    points, t = [], 0.0
+    for _ in range(300):
+        t += rnd.choice([0.0, 0.01, 0.5])  # steps (two points at one time) too
+        points.append((t, rnd.uniform(0.0, 5.0)))
+    for profile in (LoadProfile.parse("0:0,4:0,4.2:1.37,12:1.37,12.2:2.74"), LoadProfile(((1.0, 2.0),)),
+                    LoadProfile(tuple(points))):
+        times = [p[0] for p in profile.points]
+        for t_s in [rnd.uniform(-1.0, times[-1] + 1.0) for _ in range(2000)] + times + [math.nan]:
+            got, want = profile.at(t_s), _plain_at(profile, t_s)
+            assert got == want or (math.isnan(got) and math.isnan(want)), t_s
+    assert LoadProfile(tuple(points)) == LoadProfile(tuple(points))  # the times are no part of equality
