@@ -81,10 +81,11 @@ def _build_parser() -> argparse.ArgumentParser:
                         help="niceness of every process it starts (default %(default)s: ahead of "
                         "the machine's other work; needs CAP_SYS_NICE or RLIMIT_NICE, else they run "
                         "at normal priority with a warning; 0: off)")
-    parser.add_argument("--standby", type=_names, default=DEFAULT_STANDBY, metavar="NAMES",
+    parser.add_argument("--standby", type=_names, default=None, metavar="NAMES",
                         help="services (comma-separated) kept with a standby, a process with its "
                         "imports done that a restart wakes instead of starting afresh (default "
-                        f"{','.join(DEFAULT_STANDBY)}; 'none': no standby; docs/faults.md)")
+                        f"{','.join(DEFAULT_STANDBY)}, those the compose file has; 'none': no standby; "
+                        "docs/running.md)")
     parser.add_argument("--list", action="store_true", help="print what would run, start nothing")
     return parser
 
@@ -324,8 +325,11 @@ def main(argv: list[str] | None = None) -> int:
     except (ComposeError, ValueError) as err:
         print(f"slipgrip up: {err}", file=sys.stderr)
         return 2
-    unknown = set(args.standby) - {s.name for s in every if s.role == "service"}
-    if unknown:
+    known = {s.name for s in every if s.role == "service"}
+    unknown = set(args.standby or ()) - known
+    if args.standby is None:
+        args.standby = tuple(name for name in DEFAULT_STANDBY if name in known)
+    elif unknown:
         print(f"slipgrip up: --standby {','.join(sorted(unknown))}: no such service in {path}", file=sys.stderr)
         return 2
     if args.list:
