@@ -26,6 +26,7 @@ import io
 import json
 import logging
 import os
+import re
 import struct
 import types
 import typing
@@ -168,6 +169,17 @@ def schema_for_key(full_key: str) -> tuple[str, bytes] | None:
 UINT64_MAX = (1 << 64) - 1  # MCAP times are uint64
 
 
+# The header as common.messages.encode writes it: a map of 3 or more entries (fixmap or
+# map16) opening with "v" (a positive fixint), "seq" and "stamp_ns" (unsigned ints, in
+# their shortest form or not). What matches is read exactly as _read_header_streaming
+# reads it; anything else goes the streaming way.
+_UINT = rb"(?:([\x00-\x7f])|\xcc(.)|\xcd(.{2})|\xce(.{4})|\xcf(.{8}))"
+_ENCODER_HEADER = re.compile(
+    rb"(?:[\x83-\x8f]|\xde(?!\x00[\x00-\x02]).{2})\xa1v[\x00-\x7f]\xa3seq" + _UINT + rb"\xa8stamp_ns" + _UINT,
+    re.DOTALL,
+)
+
+
 def read_header(payload: bytes) -> tuple[int, int]:
     """``(seq, stamp_ns)`` of a msgpack message, decoding only those two fields.
 
@@ -176,6 +188,19 @@ def read_header(payload: bytes) -> tuple[int, int]:
     ValueError when the payload is not a msgpack map with integer seq and
     stamp_ns in [0, 2^64) (what an MCAP message can carry).
     """
+    found = _ENCODER_HEADER.match(payload)
+    if found is None:
+        return _read_header_streaming(payload)
+    g = found.groups()  # one of each five is the int's big-endian bytes
+    return (
+        int.from_bytes(g[0] or g[1] or g[2] or g[3] or g[4], "big"),
+        int.from_bytes(g[5] or g[6] or g[7] or g[8] or g[9], "big"),
+    )
+
+
+def _read_header_streaming(payload: bytes) -> tuple[int, int]:
+    """``read_header`` for any payload: the map's entries unpacked one by one until
+    seq and stamp_ns are both found."""
     unpacker = msgpack.Unpacker(io.BytesIO(payload), read_size=256, raw=False)
     try:
         count = unpacker.read_map_header()

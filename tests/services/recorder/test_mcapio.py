@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 
 import msgpack
 import pytest
@@ -114,6 +115,41 @@ def test_read_header_takes_seq_and_stamp():
         mcapio.read_header(b"\x93\x01\x02\x03")
     with pytest.raises(ValueError):
         mcapio.read_header(msgpack.packb({"seq": "1", "stamp_ns": 2}))
+
+
+def _header_or_error(read, payload: bytes) -> tuple[int, int] | str:
+    try:
+        return read(payload)
+    except ValueError:
+        return "ValueError"
+
+
+def test_read_header_fast_path_reads_what_the_streaming_one_reads():
+    """The encoder's header, matched whole, against the entry-by-entry unpacking: the
+    same (seq, stamp_ns) or the same ValueError on every edge value, every way an int
+    can be packed, every truncation and every one-byte change of a header."""
+    edges = [0, 1, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32, 2**64 - 1]
+    payloads = [m.encode(h.wrench(seq, stamp)) for seq in edges for stamp in edges]
+    payloads += [m.encode(h.frame(41, h.T0_NS + 9)), m.encode(h.slip(3, h.T0_NS, 0.4))]
+    for seq, stamp in [(5, 7), (300, 2**40)]:  # ints not in their shortest form
+        for wide in (b"\xcc", b"\xcd", b"\xce", b"\xcf"):
+            size = {b"\xcc": 1, b"\xcd": 2, b"\xce": 4, b"\xcf": 8}[wide]
+            if seq < 256**size and stamp < 256**size:
+                payloads.append(b"\x85\xa1v\x01\xa3seq" + wide + seq.to_bytes(size, "big")
+                                + b"\xa8stamp_ns" + wide + stamp.to_bytes(size, "big") + b"\xa1x\xc0\xa1y\xc3")
+    payloads.append(msgpack.packb({"v": 1, "seq": 2, "stamp_ns": 3, **{f"f{i}": i for i in range(20)}}))  # map16
+    payloads += [b"\x82\xa1v\x01\xa3seq\x05\xa8stamp_ns\x06", b"\xde\x00\x02\xa1v\x01\xa3seq\x05\xa8stamp_ns\x06"]
+    rng = random.Random(7)
+    header = m.encode(h.wrench(70000, h.T0_NS))
+    cases = list(payloads)
+    cases += [header[:n] for n in range(len(header))]
+    cases += [header[:i] + bytes([b]) + header[i + 1 :] for i in range(40) for b in rng.sample(range(256), 24)]
+    for payload in cases:
+        assert _header_or_error(mcapio.read_header, payload) == _header_or_error(
+            mcapio._read_header_streaming, payload
+        ), payload[:40]
+    assert all(isinstance(_header_or_error(mcapio.read_header, p), tuple) for p in payloads[:-2])
+    assert [bool(mcapio._ENCODER_HEADER.match(p)) for p in payloads] == [True] * (len(payloads) - 2) + [False] * 2
 
 
 def test_json_schema_nullable_fields_are_optional():
