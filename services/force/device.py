@@ -133,6 +133,9 @@ class NetCanOemSensor:
         #: does not implement are refused here instead of waiting for no reply.
         self.firmware: FirmwareVersion | None = None
         self._warned_clock = False
+        #: per command: its request frame when it takes no values (the same frame each
+        #: poll: python-can's buses do not change what they send), and its replies' IDs
+        self._frames: dict[Command, tuple[can.Message | None, tuple[int, ...]]] = {}
 
     @property
     def is_connected(self) -> bool:
@@ -169,17 +172,24 @@ class NetCanOemSensor:
                 f"{low[0]}.{low[1]} or later, the board has {self.firmware}; it would not answer"
             )
         self._drain()
-        request = protocol.encode_request(self.base_id, command, *values)
+        frames = self._frames.get(command)
+        if frames is None:
+            fixed = protocol.request_length(command) == 0
+            constant = protocol.encode_request(self.base_id, command) if fixed else None
+            ids = tuple(protocol.can_id(self.base_id, opcode) for opcode in command.reply_opcodes)
+            frames = self._frames[command] = (constant, ids)
+        request, reply_ids = frames
+        if request is None or values:
+            request = protocol.encode_request(self.base_id, command, *values)
         self.counters.requests += 1
         try:
             self._bus.send(request)
         except Exception as err:  # any backend's failure (CanError, OSError, WebsocketClosed)
             raise DeviceError(f"F/T sensor: cannot send {command.name}: {err!r}") from err
-        expected = command.reply_opcodes
         replies: list[can.Message] = []
         deadline = time.monotonic() + timeout
         late_reads = 0
-        while len(replies) < len(expected):
+        while len(replies) < len(reply_ids):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 late_reads += 1
@@ -196,14 +206,14 @@ class NetCanOemSensor:
                 self.counters.timeouts += 1
                 raise DeviceTimeoutError(
                     f"F/T sensor (base ID {self.base_id:#x}): {command.name}: "
-                    f"{len(replies)} of {len(expected)} replies within {timeout * 1e3:.1f} ms; "
+                    f"{len(replies)} of {len(reply_ids)} replies within {timeout * 1e3:.1f} ms; "
                     "check the base ID (--base-id; factory 0x20), the bus bit rate "
                     "(factory 250 kbit/s) and the wiring"
                 )
             if (
                 msg.is_error_frame
                 or msg.is_extended_id
-                or msg.arbitration_id != protocol.can_id(self.base_id, expected[len(replies)])
+                or msg.arbitration_id != reply_ids[len(replies)]
             ):
                 self._classify_stray(msg)
                 continue

@@ -9,9 +9,13 @@ silent), then start the poll thread.
 The poll thread owns the bus. It polls the strain gauges at ``rate_hz`` on
 absolute ``time.monotonic_ns`` deadlines (a late poll is followed at once by
 the next until it is back on schedule; beyond ``MAX_LAG_S`` behind, the missed
-slots are skipped and counted) and hands every result to the service thread
-with ``rt.call_soon``. The service thread tares, converts, publishes and keeps
-the counters, so nothing is shared but the hand-over queue.
+slots are skipped and counted) and handles every result itself: it tares,
+converts, publishes (``rt.publish`` is safe from any thread) and keeps the
+counters, under the service's lock, which the queryables (on the service
+thread) take too. Handing each result to the service thread instead cost a
+wake-up of that thread and two passes of the GIL a sample, at 500 Hz the larger
+part of the service's CPU (docs/cpu.md); only the tare's file write, which may
+wait on the disk, is handed over (``rt.call_soon``).
 
 Tare: the mean gauges of ``tare_samples`` good samples. It is written to the
 tare store (``--tare-store``, :mod:`services.force.tare_store`) and read back at
@@ -211,26 +215,41 @@ class ForceStats:
 
 
 class _Poller(threading.Thread):
-    """The poll thread: reads the gauges on absolute deadlines, hands results over."""
+    """The poll thread: reads the gauges on absolute deadlines and hands each result
+    to the service's handler, on this thread, under the service's lock."""
 
     def __init__(
         self,
         sensor: NetCanOemSensor,
         period_ns: int,
-        deliver: Callable[[Callable[[], None]], None],
+        report_error: Callable[[str], None],
         service: ForceService,
     ) -> None:
         super().__init__(name="force-poll", daemon=True)
         self._sensor = sensor
         self._period_ns = period_ns
-        self._deliver = deliver
+        self._report_error = report_error
         self._service = service
         self._stop_event = threading.Event()
         self.skipped_slots = 0
         self.logged_bug = False
+        self._logged_handler_bug = False
 
     def stop(self) -> None:
         self._stop_event.set()
+
+    def _deliver(self, handler: Callable[..., None], *args: Any) -> None:
+        """``handler(*args)`` under the service's lock; an exception is a bug of the
+        handler: logged once with its traceback, kept as the last error, never the end
+        of the polling."""
+        try:
+            with self._service._lock:
+                handler(*args)
+        except Exception as err:
+            if not self._logged_handler_bug:
+                self._logged_handler_bug = True
+                log.exception("F/T sample handler failed")
+            self._report_error(f"handler {handler.__name__} failed: {err!r}")
 
     def run(self) -> None:
         service, sensor, period = self._service, self._sensor, self._period_ns
@@ -247,25 +266,25 @@ class _Poller(threading.Thread):
             except DeviceTimeoutError:
                 self._deliver(service._on_missed)
             except ProtocolError as err:
-                self._deliver(partial(service._on_bad_reply, str(err)))
+                self._deliver(service._on_bad_reply, str(err))
             except DeviceError as err:
-                self._deliver(partial(service._on_bus_error, str(err)))
+                self._deliver(service._on_bus_error, str(err))
                 self._stop_event.wait(0.1)  # a broken bus: do not spin
             except Exception as err:  # a bug must not stop the polling silently
                 if not self.logged_bug:
                     self.logged_bug = True
                     log.exception("F/T poll failed")
-                self._deliver(partial(service._on_bus_error, f"poll failed: {err!r}"))
+                self._deliver(service._on_bus_error, f"poll failed: {err!r}")
                 self._stop_event.wait(0.1)
             else:
-                self._deliver(partial(service._on_sample, sample, late_ns))
+                self._deliver(service._on_sample, sample, late_ns)
             deadline += period
             behind = time.monotonic_ns() - deadline
             if behind > max_lag_ns:
                 slots = behind // period
                 deadline += slots * period
                 self.skipped_slots += slots
-                self._deliver(partial(service._on_skipped, slots))
+                self._deliver(service._on_skipped, slots)
 
 
 class ForceService:
@@ -292,10 +311,13 @@ class ForceService:
         self.tare_record: store.TareRecord | None = None
         #: where the bias in use came from: none, start-up, stored, query, forced
         self.tare_source = "none" if settings.tare_samples else "disabled"
-        self._recent: deque[np.ndarray] = deque(maxlen=RECENT_SAMPLES)
+        self._recent: deque[tuple[int, ...]] = deque(maxlen=RECENT_SAMPLES)  # good gauges
         self._check_stored = False
         self._missed_run = 0
         self._in_fault = False
+        #: held by the poll thread's handlers (``_on_*``) and the queryables: all the
+        #: state above is theirs
+        self._lock = threading.Lock()
 
     # --- lifecycle ----------------------------------------------------------------
 
@@ -318,7 +340,7 @@ class ForceService:
             self._restore_tare(self.info)
         rt.queryable(TARE_KEY, self._on_tare_query)
         rt.queryable(STATS_KEY, self._on_stats_query)
-        self._poller = _Poller(self.sensor, round(1e9 / s.rate_hz), rt.call_soon, self)
+        self._poller = _Poller(self.sensor, round(1e9 / s.rate_hz), rt.report_error, self)
         self._poller.start()
         log.info(
             "polling the F/T sensor at %s Hz (base ID %#x, timeout %s ms); %s",
@@ -420,7 +442,7 @@ class ForceService:
             except Exception as err:  # a dead connection cannot be closed cleanly
                 log.warning("closing the CAN bus failed: %r", err)
 
-    # --- on the service thread ----------------------------------------------------
+    # --- on the poll thread, under the lock -----------------------------------------
 
     def _on_sample(self, sample: GaugeSample, late_ns: int) -> None:
         rt, info = self._rt, self.info
@@ -434,7 +456,7 @@ class ForceService:
         self._missed_run = 0
         ok = protocol.status_ok(sample.status)
         if ok:
-            self._recent.append(np.asarray(sample.gauges, dtype=np.float64))
+            self._recent.append(sample.gauges)  # np.mean of them is what a tare would take
             if self._check_stored and len(self._recent) == RECENT_SAMPLES:
                 self._check_stored = False
                 self._log_stored_check()
@@ -451,13 +473,13 @@ class ForceService:
             )
         if self.bias_counts is None:
             return  # first tare not complete: nothing meaningful to publish yet
-        wrench = info.calibration.wrench_si(sample.gauges, self.bias_counts)
+        w = info.calibration.wrench_si(sample.gauges, self.bias_counts).tolist()  # Python floats
         rt.publish(
             keys.WRENCH,
             Wrench(
                 stamp_ns=sample.stamp_ns,
-                force_n=(float(wrench[0]), float(wrench[1]), float(wrench[2])),
-                torque_nm=(float(wrench[3]), float(wrench[4]), float(wrench[5])),
+                force_n=(w[0], w[1], w[2]),
+                torque_nm=(w[3], w[4], w[5]),
                 status=sample.status,
                 valid=ok,
             ),
@@ -501,15 +523,21 @@ class ForceService:
             np.round(bias, 1).tolist(),
         )
         path = self.settings.tare_store
-        if path is not None:
-            try:
-                store.save(path, self.tare_record)
-            except OSError as err:
-                text = f"the tare could not be stored in {path}: {err}; a restart would tare again"
-                log.warning("%s", text)
-                self._rt.report_error(text)
-            else:
-                log.info("tare stored in %s", path)
+        if path is not None:  # the file, written and synced, on the service thread
+            self._rt.call_soon(partial(self._store_tare, path, self.tare_record))
+
+    def _store_tare(self, path: Path, record: store.TareRecord) -> None:
+        """On the service thread: write ``record`` to the tare store (the poll thread
+        does not wait on the disk)."""
+        assert self._rt is not None
+        try:
+            store.save(path, record)
+        except OSError as err:
+            text = f"the tare could not be stored in {path}: {err}; a restart would tare again"
+            log.warning("%s", text)
+            self._rt.report_error(text)
+        else:
+            log.info("tare stored in %s", path)
 
     def _log_stored_check(self) -> None:
         """Once, after a restored tare: what the sensor reads against it (a load held
@@ -555,6 +583,8 @@ class ForceService:
     def _on_skipped(self, slots: int) -> None:
         self.stats.skipped_slots += slots
 
+    # --- on the service thread: the queryables ---------------------------------------
+
     def _on_tare_query(self, payload: bytes | None) -> bytes:
         """``force/tare``: start a tare, or refuse at once if the recent samples
         read a load against the bias in use. Payload: none, or JSON
@@ -573,6 +603,12 @@ class ForceService:
                     f'payload {payload[:80]!r}: expected {{"force": true}} or {{"force": false}}'
                 )
             forced = request.get("force", False)
+        with self._lock:  # the poll thread's state
+            return self._start_tare(forced)
+
+    def _start_tare(self, forced: bool) -> bytes:
+        """Under the lock: refuse at once (a load against the bias in use, unless
+        ``forced``) or start a tare; the reply."""
         n = self._tare_target
         if not forced and self.bias_counts is not None and len(self._recent) >= RECENT_SAMPLES // 5:
             force, tangential, normal = self._load_n(np.mean(self._recent, axis=0))
@@ -621,4 +657,5 @@ class ForceService:
         return out
 
     def _on_stats_query(self, payload: bytes | None) -> bytes:
-        return json.dumps(self.stats_dict()).encode()
+        with self._lock:  # the poll thread's counters, as one snapshot
+            return json.dumps(self.stats_dict()).encode()
