@@ -128,10 +128,17 @@ class WrenchBuffer:
 
     def between(self, after_ns: int, before_ns: int) -> list[WrenchSample]:
         """The valid samples with after_ns < stamp < before_ns, in stamp order."""
-        stamps = self._stamps
+        stamps, samples = self._stamps, self._samples
         lo = bisect.bisect_right(stamps, after_ns)
         hi = bisect.bisect_left(stamps, before_ns)
-        return [s for s in itertools.islice(self._samples, lo, hi) if s.valid]
+        n = len(samples)
+        if lo <= n - hi:
+            return [s for s in itertools.islice(samples, lo, hi) if s.valid]
+        # nearer the newest end (a frame's span, the usual case): islice walks a deque
+        # from where it starts, so walk it from that end
+        newest_first = [s for s in itertools.islice(reversed(samples), n - hi, n - lo) if s.valid]
+        newest_first.reverse()
+        return newest_first
 
     def load_rate(self, stamp_ns: int) -> float:
         """|d f_l / dt| at ``stamp_ns``, N/s (f_l the tangential force, the norm of x

@@ -113,3 +113,15 @@ def test_load_rate_skips_invalid_samples():
     buf = _ramp_buffer(2.0, n=5)  # samples at 0, 2, 4, 6, 8 ms
     buf.add(WrenchSample(9_000_000, 100, (0.0, 99.0, -5.0), (0.0, 0.0, 0.0), False))
     assert buf.load_rate(9_000_000) == pytest.approx(2.0, rel=1e-9)
+
+
+def test_between_takes_the_valid_samples_strictly_inside_from_either_end():
+    buf = WrenchBuffer(capacity=50, max_skew_ns=5)
+    for i in range(60):  # the first ten pushed out by the capacity
+        buf.add(WrenchSample(i * 10, i, (float(i), 0.0, 0.0), (0.0, 0.0, 0.0), valid=i % 7 != 0))
+    held = list(buf._samples)
+    for after_ns in range(-5, 610, 15):
+        for before_ns in range(-5, 610, 35):
+            want = [s for s in held if after_ns < s.stamp_ns < before_ns and s.valid]
+            assert buf.between(after_ns, before_ns) == want
+    assert [s.seq for s in buf.between(540, 600)] == [55, 57, 58, 59]  # 56 invalid
