@@ -51,6 +51,14 @@ def read_stat(pid: int) -> Stat | None:
     return Stat(int(fields[1]), int(fields[11]) * TICK_S, int(fields[12]) * TICK_S, int(fields[19]))
 
 
+def cpu_s(pid: int) -> float:
+    """``pid``'s user + system CPU time, s; raises ProcessLookupError once it is gone."""
+    stat = read_stat(pid)
+    if stat is None:
+        raise ProcessLookupError(pid)
+    return stat.cpu_s
+
+
 def read_cmdline(pid: int) -> list[str]:
     """``pid``'s argv, empty once it is gone (or for a kernel thread)."""
     try:

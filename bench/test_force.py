@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from bench.proc_cpu import cpu_s
 from common.canbus import LoopbackCanServer
 from common.messages import Wrench, decode
 from common.transport import free_loopback_port, zenoh_config
@@ -38,12 +39,6 @@ REPO = Path(__file__).resolve().parents[1]
 SECONDS = float(os.environ.get("FORCE_BENCH_SECONDS", "60"))
 SWEEP_HZ = [float(v) for v in os.environ.get("FORCE_BENCH_SWEEP", "1000,1500,2000").split(",") if v]
 SWEEP_SECONDS = float(os.environ.get("FORCE_BENCH_SWEEP_SECONDS", "5"))
-CLK_TCK = os.sysconf("SC_CLK_TCK")
-
-
-def _cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / CLK_TCK
 
 
 @contextmanager
@@ -156,7 +151,7 @@ def _run(rate_hz: float, seconds: float, log_dir: Path) -> RunResult:
                 print(f"--- {name} log:\n{(log_dir / f'{name}.log').read_text()[-3000:]}")
             raise
         pids = {"can server": server.pid, "board": board.pid, "force": service.pid}
-        cpu0 = {k: _cpu_s(p) for k, p in pids.items() if p is not None}
+        cpu0 = {k: cpu_s(p) for k, p in pids.items() if p is not None}
         before = stats()
         t0 = time.monotonic()
         recording.set()
@@ -164,7 +159,7 @@ def _run(rate_hz: float, seconds: float, log_dir: Path) -> RunResult:
         recording.clear()
         elapsed = time.monotonic() - t0
         after = stats()
-        cpu1 = {k: _cpu_s(p) for k, p in pids.items() if p is not None}
+        cpu1 = {k: cpu_s(p) for k, p in pids.items() if p is not None}
         sub.undeclare()
     assert before is not None and after is not None
     with lock:

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import pytest
 
+from bench.proc_cpu import cpu_s
 from common.transport import free_loopback_port
 from tests.conftest import has_subscribers, wait_until
 
@@ -49,12 +50,6 @@ def _conf(listen: int | None = None, connect: int | None = None):
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{connect}"]))
     return conf
-
-
-def _cpu_s(pid: int) -> float:
-    """utime + stime of a process, s."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _machine_busy_s() -> tuple[float, float]:
@@ -154,11 +149,11 @@ def test_recorder_load(tmp_path):
         # CPU accounting starts once the publisher is matched (its first message)
         wait_until(lambda: path.exists() and path.stat().st_size > 10_000 or publisher.poll() is not None,
                    60, what="the first chunk")
-        cpu0, (busy0, total0), t0 = _cpu_s(recorder.pid), _machine_busy_s(), time.monotonic()
+        cpu0, (busy0, total0), t0 = cpu_s(recorder.pid), _machine_busy_s(), time.monotonic()
         out, err = publisher.communicate(timeout=seconds + 120)
         assert publisher.returncode == 0, err
         counts = json.loads(out.strip().splitlines()[-1])
-        cpu1, (busy1, total1), t1 = _cpu_s(recorder.pid), _machine_busy_s(), time.monotonic()
+        cpu1, (busy1, total1), t1 = cpu_s(recorder.pid), _machine_busy_s(), time.monotonic()
         stop0 = time.monotonic()
         recorder.send_signal(signal.SIGINT)
         code = recorder.wait(timeout=120)
