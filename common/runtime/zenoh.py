@@ -79,7 +79,13 @@ class ZenohRuntime(_BaseRuntime):
         self._serve_by_ns = _NEVER_NS
         self._malloc_trim: Callable[[int], int] | None = None  # see trim_memory_when_idle
         self._trimmed_ns = 0
-        self._cond = threading.Condition(self._lock)
+        # The service thread sleeps on _bell (held, so that acquiring it waits) with
+        # _sleeping set; whoever gives it work under _lock finds _sleeping, clears it and
+        # releases _bell once: a Condition's hand-off without its waiter lock made and
+        # queued at each wait (bench/handoff_cpu.py).
+        self._bell = threading.Lock()
+        self._bell.acquire()
+        self._sleeping = False
         self._timers: list[tuple[int, int, Timer]] = []
         self._order = itertools.count()
         self._session: zenoh.Session | None = None
@@ -124,7 +130,7 @@ class ZenohRuntime(_BaseRuntime):
         self._publishers.clear()
         self._declared.clear()
         session.close()
-        with self._cond:
+        with self._lock:
             self._queue.clear()
             self._serve_by_ns = _NEVER_NS
 
@@ -145,7 +151,7 @@ class ZenohRuntime(_BaseRuntime):
         into an empty queue). ``delay_ns``: the item may wait this long for the service
         thread (which then takes up everything queued, in order)."""
         overflow = False
-        with self._cond:
+        with self._lock:
             queue = self._queue
             while queue and (len(queue) >= self._queue_size or self._queued_bytes + size > self._queue_bytes):
                 self._queued_bytes -= queue.popleft()[1]
@@ -156,7 +162,7 @@ class ZenohRuntime(_BaseRuntime):
             self._queued_bytes += size
             if now + delay_ns < self._serve_by_ns:
                 self._serve_by_ns = now + delay_ns
-                self._cond.notify()  # else the service thread is busy, or wakes by then
+                self._wake()  # else the service thread is busy, or wakes by then
         if overflow:
             self._last_error = f"service thread behind: dropped {self._dropped} work items so far"
             self._warn_limited(
@@ -227,10 +233,28 @@ class ZenohRuntime(_BaseRuntime):
                 gc.collect(generation)
                 return
 
+    def _wake(self) -> None:
+        """Wake the service thread if it sleeps; under ``_lock``."""
+        if self._sleeping:
+            self._sleeping = False
+            self._bell.release()
+
+    def _sleep(self, timeout_s: float) -> None:
+        """Wait for ``_wake`` or ``timeout_s``; called with ``_lock`` held once, which is
+        released while waiting and held again on return."""
+        self._sleeping = True
+        self._lock.release()
+        try:
+            self._bell.acquire(True, timeout_s)
+        finally:
+            self._lock.acquire()
+            self._sleeping = False
+            self._bell.acquire(False)  # a wake that came after the timeout: taken back
+
     def request_stop(self, exit_code: int = 0) -> None:
         super().request_stop(exit_code)
-        with self._cond:
-            self._cond.notify_all()
+        with self._lock:  # an RLock: also from a signal handler on the service thread
+            self._wake()
 
     def run(self) -> int:
         """Declare the liveliness token, then run handlers, timers and queued work on
@@ -245,7 +269,7 @@ class ZenohRuntime(_BaseRuntime):
             self._collect_if_due(idle)
             if idle:
                 self._trim_if_due()
-            with self._cond:
+            with self._lock:
                 now = time.monotonic_ns()
                 queue = self._queue
                 # A message that arrived before the next timer was due runs first: a
@@ -273,7 +297,7 @@ class ZenohRuntime(_BaseRuntime):
                     wait_ns = self._timers[0][0] - now if self._timers else 200_000_000
                     if queue:  # samples that may wait: until the first of them may not
                         wait_ns = min(wait_ns, self._serve_by_ns - now)
-                    self._cond.wait(min(wait_ns, 200_000_000) / 1e9)
+                    self._sleep(min(wait_ns, 200_000_000) / 1e9)
                     continue
             fn, args = work
             fn(*args)
@@ -337,10 +361,10 @@ class ZenohRuntime(_BaseRuntime):
         self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
 
     def _add_timer(self, timer: Timer, first_delay_ns: int) -> None:
-        with self._cond:
+        with self._lock:
             due = time.monotonic_ns() + first_delay_ns
             heapq.heappush(self._timers, (due, next(self._order), timer))
-            self._cond.notify()
+            self._wake()
 
     def _add_queryable(self, full_key: str, handler: Callable[[bytes | None], bytes]) -> None:
         def on_query(query: zenoh.Query) -> None:
