@@ -9,7 +9,8 @@ its process tree every ``--sample-s`` and prints, when it exits: every process's
 seconds (the last sample of each, so the final fraction of a second of a process is
 missed alike in every run), the total, the wall time, the load average at the start,
 and the sim's CPU per second of wall time between ``--steady`` seconds of its life
-(default 10-30 s: the load profile running, start-up over).
+(default 10-30 s: the load profile running, start-up over). The demo's console
+output (its summary, or why it failed) is kept beside the recording, which is deleted.
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ def run_demo(tree: Path, out: Path, sample_s: float, steady: tuple[float, float]
     load = os.getloadavg()[0]
     t0 = time.monotonic()
     argv = [sys.executable, "-m", "services.cli", "demo", "--quiet", "-o", str(out)]
-    proc = subprocess.Popen(argv, cwd=tree, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    console = out.with_suffix(".console.txt").open("wb")  # the demo's summary, or its error
+    proc = subprocess.Popen(argv, cwd=tree, env=env, stdout=console, stderr=subprocess.STDOUT)
     cpu: dict[tuple[int, int], tuple[str, float]] = {}
     sim_series: list[tuple[float, float]] = []  # (s since the sim started, its CPU s)
     sim_key: tuple[int, int] | None = None
@@ -44,6 +46,8 @@ def run_demo(tree: Path, out: Path, sample_s: float, steady: tuple[float, float]
                 continue
             key = (pid, st.start_ticks)
             name = process_name(read_cmdline(pid))
+            if name == "?" and key in cpu:  # exited (a zombie has no argv): its name stays
+                name = cpu[key][0]
             cpu[key] = (name, st.cpu_s)
             if name == "sim":
                 if sim_key is None:
@@ -52,6 +56,7 @@ def run_demo(tree: Path, out: Path, sample_s: float, steady: tuple[float, float]
                     sim_series.append((now - sim_t0, st.cpu_s))
         time.sleep(sample_s)
     wall_s = time.monotonic() - t0
+    console.close()
     totals: dict[str, float] = {}
     for name, cpu_s in cpu.values():
         totals[name] = totals.get(name, 0.0) + cpu_s

@@ -313,9 +313,7 @@ class Calibration:
         self, gauges: Sequence[float] | np.ndarray, bias: Sequence[float] | np.ndarray
     ) -> np.ndarray:
         """``[fx, fy, fz, tx, ty, tz]`` in N and N*m: matrix x (gauges - bias) / counts."""
-        if type(bias) is not np.ndarray or bias.dtype != np.float64:
-            bias = np.asarray(bias, dtype=np.float64)  # (the force service's is already one)
-        delta = np.asarray(gauges, dtype=np.float64) - bias
+        delta = np.asarray(gauges, dtype=np.float64) - np.asarray(bias, dtype=np.float64)
         result: np.ndarray = (self.matrix @ delta) * self._si_per_count
         return result
 
