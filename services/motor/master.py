@@ -846,14 +846,20 @@ class Epos4Master:
             current_a = self._effective_setpoint(time.monotonic()) \
                 if controlword == obj.CW_ENABLE_OPERATION else 0.0
         permille = self.permille_for(current_a)
-        if self._rpdo_content == (controlword, permille):
+        held = self._rpdo_content
+        if held == (controlword, permille):
             return False
         rpdo = self.node.rpdo[1]
         # The target torque first: a frame sent between the two writes then carries
         # the new torque with the old controlword, which is safe both ways (a
-        # controlword other than enable operation always comes with 0 here).
-        rpdo[obj.TARGET_TORQUE].raw = permille
-        rpdo[obj.CONTROLWORD].raw = controlword
+        # controlword other than enable operation always comes with 0 here). A value
+        # the PDO already holds is not written again (each write encodes it and updates
+        # the running task: at 500 set-points a second, the controlword's was half of
+        # set_current's CPU).
+        if held is None or held[1] != permille:
+            rpdo[obj.TARGET_TORQUE].raw = permille
+        if held is None or held[0] != controlword:
+            rpdo[obj.CONTROLWORD].raw = controlword
         self._rpdo_content = (controlword, permille)
         self._sent_permille = permille
         return True
