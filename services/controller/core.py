@@ -67,6 +67,7 @@ class GripController:
         initial_grip_force_n: float = 1.0,
         max_current_a: float = 1.0,
         stale_after_ns: int = 100_000_000,
+        late_friction_ns: int = 1_000_000_000,
         mu_prior: float | None = 0.3,
         load_lead_s: float = 0.0,
         load_rate_filter_s: float = 0.02,
@@ -83,6 +84,8 @@ class GripController:
             raise ConfigError(f"max_current_a = {max_current_a!r}: must be > 0")
         if stale_after_ns <= 0:
             raise ConfigError(f"stale_after_ns = {stale_after_ns!r}: must be > 0")
+        if late_friction_ns < 0:
+            raise ConfigError(f"late_friction_ns = {late_friction_ns!r}: must be >= 0 (0: none)")
         if mu_prior is not None and not 0 < mu_prior <= 5:
             raise ConfigError(f"mu_prior = {mu_prior!r}: must be in (0, 5]")
         if not 0 <= load_lead_s <= 1.0:
@@ -109,6 +112,8 @@ class GripController:
         self.transmission = transmission
         self.max_current_a = max_current_a
         self.stale_after_ns = stale_after_ns
+        self.late_friction_ns = late_friction_ns
+        self.late_estimates = 0  # feedforward: estimates past stale_after_ns that taught mu
         self.grip_force_n = initial_grip_force_n
         self.mu_hat: float | None = None
         self.started = False  # a valid estimate has been seen
@@ -140,8 +145,18 @@ class GripController:
         """
         if not valid or not math.isfinite(phi):
             return self._hold("invalid_estimate")
-        if now_ns - stamp_ns > self.stale_after_ns:
-            return self._hold("stale_estimate")
+        age_ns = now_ns - stamp_ns
+        if age_ns > self.stale_after_ns:
+            # Under the feed-forward law an estimate does not set the grip (the load does,
+            # at the force rate): it measures mu from the frame's own phi, load and grip,
+            # which stay true however late they come. So a late one still teaches mu,
+            # up to late_friction_ns. Measured: when the first load comes, the history
+            # estimator falls behind by up to 210 ms for some 15 frames, and with every
+            # such estimate held the grip stayed on the prior's 23 N for 0.5 s against
+            # the 13.7 N it needs (docs/experiments.md, the real-time demo's settling).
+            if not (self.settings.law == "feedforward" and age_ns <= self.late_friction_ns):
+                return self._hold("stale_estimate")
+            self.late_estimates += 1
         if self._last_step_stamp_ns is not None and stamp_ns <= self._last_step_stamp_ns:
             return self._hold("out_of_order_estimate")
         dt_s = (

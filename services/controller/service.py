@@ -96,6 +96,9 @@ class ControllerSettings:
     max_current_a: float = setting(1.0, "current clamp, A")
     stale_after_ms: float = setting(
         100.0, "an estimate older than this holds the grip, ms (3 frames at 30 fps)")
+    late_friction_ms: float = setting(
+        1000.0, "feedforward: an estimate older than --stale-after-ms but not this still "
+        "teaches mu (its phi, load and grip are the frame's own), ms; 0: none")
     startup_period_s: float = 0.05
     mu_prior: float | None = setting(
         0.3, "feedforward: the lowest friction expected, used until mu is estimated "
@@ -133,6 +136,7 @@ class ControllerService:
             initial_grip_force_n=settings.initial_grip_force_n,
             max_current_a=settings.max_current_a,
             stale_after_ns=int(settings.stale_after_ms * 1e6),
+            late_friction_ns=int(settings.late_friction_ms * 1e6),
             mu_prior=settings.mu_prior,
             load_lead_s=settings.load_lead_ms * 1e-3,
             reflex_gain=settings.reflex_gain,

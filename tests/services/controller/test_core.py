@@ -175,3 +175,40 @@ def test_an_uncertain_mu_read_at_a_small_load_holds_more_grip_when_the_load_ramp
 def test_mu_confidence_sigmas_is_checked():
     with pytest.raises(ConfigError, match="mu_confidence_sigmas"):
         GripController(ControlSettings(), Transmission(), mu_confidence_sigmas=-1.0)
+
+
+def test_a_late_estimate_still_teaches_mu_under_the_feed_forward_law():
+    """The feed-forward law's grip follows the load; an estimate only measures mu, from
+    the frame's own phi, load and grip, so one past the staleness bound still counts,
+    up to ``late_friction_ns``. The paper law, whose step is the estimate's, holds."""
+    def feedforward() -> GripController:
+        c = GripController(ControlSettings(law="feedforward", gain=0.5), Transmission(),
+                           initial_grip_force_n=5.0, mu_prior=0.3, load_lead_s=0.0)
+        for i in range(500):  # a second at 1.37 N: the grip on the prior's mu
+            c.on_load(1.37, i * 2 * MS)
+        return c
+
+    c = feedforward()
+    on_prior = c.grip_force_n
+    assert on_prior == pytest.approx(1.37 / (0.3 * 0.2), rel=1e-6)
+    t0 = 1000 * MS
+    for i in range(1, 6):  # the true mu is 0.5: phi 0.12 at this grip; each 180 ms late
+        stamp = t0 + i * 40 * MS
+        d = c.on_estimate(1.37 / (0.5 * on_prior), True, stamp, 1.37, stamp + 180 * MS,
+                          normal_force_n=on_prior, phi_std=0.005)
+        assert d.stepped and d.hold_reason is None
+    assert c.late_estimates == 5
+    assert c.friction.mu_hat == pytest.approx(0.5, rel=0.1)
+    c.on_load(1.37, t0 + 400 * MS)
+    assert c.grip_force_n < on_prior  # on its way to 1.37 / (0.5 * 0.2)
+
+    too_late = feedforward()
+    d = too_late.on_estimate(0.12, True, t0, 1.37, t0 + 1100 * MS, normal_force_n=on_prior, phi_std=0.005)
+    assert not d.stepped and d.hold_reason == "stale_estimate"
+    never = GripController(ControlSettings(law="feedforward", gain=0.5), Transmission(), initial_grip_force_n=5.0,
+                           late_friction_ns=0)
+    assert never.on_estimate(0.12, True, t0, 1.37, t0 + 180 * MS).hold_reason == "stale_estimate"
+    paper = _ctl()
+    assert paper.on_estimate(0.5, True, t0, 0.3, t0 + 180 * MS).hold_reason == "stale_estimate"
+    with pytest.raises(ConfigError, match="late_friction_ns"):
+        _ctl(late_friction_ns=-1)
