@@ -3,7 +3,9 @@ recorder's subscription), on ZenohRuntime and on the in-process bus."""
 
 from __future__ import annotations
 
+import functools
 import threading
+from collections.abc import Sized
 
 import pytest
 
@@ -14,6 +16,10 @@ from common.runtime import ZenohRuntime
 from tests.conftest import loopback_config, wait_until
 
 RIG = "rigbatch"
+
+
+def _has(items: Sized, n: int) -> bool:
+    return len(items) == n
 
 
 def _wrench(i: int) -> Wrench:
@@ -44,7 +50,7 @@ def test_samples_that_may_wait_reach_the_handler_with_nothing_else_queued() -> N
         for batch in range(3):  # each batch after the previous one ran: a fresh wake-up each
             for i in range(4):
                 rt.publish("w", _wrench(4 * batch + i))
-            wait_until(lambda n=4 * batch + 4: len(got) == n, what=f"batch {batch} delivered")
+            wait_until(functools.partial(_has, got, 4 * batch + 4), what=f"batch {batch} delivered")
         rt.request_stop()
         thread.join(5)
         assert not thread.is_alive()

@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 import signal
 import textwrap
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -45,7 +46,7 @@ if __name__ == "__main__":
 
 
 @pytest.fixture
-def group(tmp_path: Path) -> ProcessGroup:
+def group(tmp_path: Path) -> Iterator[ProcessGroup]:
     (tmp_path / "standby_probe_lib.py").write_text(_LIB)
     (tmp_path / "standby_probe.py").write_text(textwrap.dedent(_MAIN))
     g = ProcessGroup(log_dir=tmp_path / "logs")
