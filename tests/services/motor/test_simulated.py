@@ -20,9 +20,15 @@ from services.motor.simulated import SimulatedDriveConfig, SimulatedEpos4
 from tests.conftest import wait_until
 from tests.services.motor.conftest import FrameLog
 
+#: the test's SDO client waits this long for a reply (canopen's default is 0.3 s): the
+#: simulated drive answers from a Python thread, which a loaded machine can keep off the
+#: CPU for longer (make test had one "No SDO response received" of hundreds)
+SDO_TIMEOUT_S = 2.0
+
 
 def _remote(network: canopen.Network, node_id: int = 1) -> canopen.RemoteNode:
     node = canopen.RemoteNode(node_id, build_object_dictionary(node_id))
+    node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_S
     network.add_node(node)
     return node
 
