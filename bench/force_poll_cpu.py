@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import statistics
 import subprocess
 import sys
@@ -36,21 +35,11 @@ sys.path.insert(0, str(ROOT))
 import zenoh  # noqa: E402
 
 from bench.proc_cpu import read_stat  # noqa: E402
+from bench.trees import tree_before  # noqa: E402
 from common.canbus import LoopbackCanBus  # noqa: E402
 from common.transport import free_loopback_port, zenoh_config  # noqa: E402
 
 FILES = ("services/force/service.py", "services/force/device.py")
-
-
-def tree_before(rev: str, into: Path) -> Path:
-    """The working tree's ``common`` and ``services`` with FILES as at ``rev``."""
-    for top in ("common", "services"):
-        shutil.copytree(ROOT / top, into / top, ignore=shutil.ignore_patterns("__pycache__"))
-    for path in FILES:
-        source = subprocess.run(["git", "show", f"{rev}:{path}"], cwd=ROOT, check=True,
-                                capture_output=True).stdout
-        (into / path).write_bytes(source)
-    return into
 
 
 class Counter:
@@ -128,7 +117,7 @@ def main() -> None:
                 zenoh.open(zenoh_config(listen=[f"tcp/127.0.0.1:{port}"])) as session:
             count = Counter()
             sub = session.declare_subscriber("slipgrip/rig0/force/wrench", count)
-            trees = {"before": tree_before(args.against, Path(tmp)), "after": ROOT}
+            trees = {"before": tree_before(args.against, Path(tmp), FILES), "after": ROOT}
             for _ in range(args.rounds):
                 for label, tree in trees.items():  # alternating, back to back
                     cpu, n, stats = run_once(tree, can_args, port, session, count, args.warmup_s, args.seconds)

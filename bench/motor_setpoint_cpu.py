@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import statistics
 import subprocess
 import sys
@@ -23,6 +22,10 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from bench.trees import tree_before  # noqa: E402
+
 FILES = ("services/motor/master.py",)
 
 WORKER = """
@@ -52,17 +55,6 @@ drive.stop()
 """
 
 
-def tree_before(rev: str, into: Path) -> Path:
-    """The working tree's ``common`` and ``services`` with FILES as at ``rev``."""
-    for top in ("common", "services"):
-        shutil.copytree(ROOT / top, into / top, ignore=shutil.ignore_patterns("__pycache__"))
-    for path in FILES:
-        source = subprocess.run(["git", "show", f"{rev}:{path}"], cwd=ROOT, check=True,
-                                capture_output=True).stdout
-        (into / path).write_bytes(source)
-    return into
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--against", default="HEAD")
@@ -71,7 +63,7 @@ def main() -> None:
     args = parser.parse_args()
     times: dict[str, list[float]] = {"before": [], "after": []}
     with tempfile.TemporaryDirectory() as tmp:
-        trees = {"before": tree_before(args.against, Path(tmp)), "after": ROOT}
+        trees = {"before": tree_before(args.against, Path(tmp), FILES), "after": ROOT}
         for _ in range(args.rounds):
             for label, tree in trees.items():  # alternating, back to back
                 out = subprocess.run([sys.executable, "-c", WORKER, str(args.n)], cwd=tree,
