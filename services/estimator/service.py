@@ -294,11 +294,10 @@ class EstimatorService:
         self.rt = rt
         # where a restart's time goes (docs/faults.md, the estimator's restart)
         woken = woken_since()
-        started = process_age_s()
         if woken is not None:
             log.info("attaching %.2f s after it was woken from its standby, %.2f s of CPU since (the "
                      "session; its imports were done before)", *woken)
-        elif started is not None:
+        elif (started := process_age_s()) is not None:
             log.info("attaching %.2f s after the process started, %.2f s of CPU since (the interpreter, "
                      "its imports, the session)", started, time.process_time())
         self._prewarm = Prewarm(rt, self.settings.prewarm_ms, self.prewarm)

@@ -247,6 +247,8 @@ class _Standbys:
         if time.monotonic() < self._due_s:
             return
         for name in self._names:
+            if self._failures[name] >= STANDBY_MAX_FAILURES:
+                continue  # given up on (said once)
             standby = self._group.standby(name)
             if standby is not None and standby.poll() is None:
                 continue
@@ -255,7 +257,8 @@ class _Standbys:
                 if self._failures[name] == STANDBY_MAX_FAILURES:
                     print(f"  {name:<12} no more standbys: {STANDBY_MAX_FAILURES} exited with code "
                           f"{standby.returncode}; see {self._group.log_path(name)}", flush=True)
-            if self._failures[name] >= STANDBY_MAX_FAILURES or self._group.returncode(name) is not None:
+                    continue
+            if self._group.returncode(name) is not None:
                 continue
             pid = self._group.start_standby(name)
             if pid is not None:

@@ -115,3 +115,45 @@ def test_stopping_the_group_stops_a_waiting_standby(group: ProcessGroup) -> None
 
 def test_woken_since_is_none_outside_a_standby() -> None:
     assert woken_since() is None
+
+
+_BROKEN = """\
+import signal
+import sys
+
+if sys.argv[0].endswith("standby.py"):  # a standby's import fails; the service itself runs
+    raise ImportError("broken in a standby")
+
+if __name__ == "__main__":
+    print("main", flush=True)
+    signal.sigwait({signal.SIGTERM, signal.SIGINT})
+"""
+
+
+def test_up_gives_up_on_standbys_that_keep_failing_and_says_so_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from services.launcher import up
+
+    (tmp_path / "broken_probe.py").write_text(_BROKEN)
+    monkeypatch.setattr(up, "STANDBY_SETTLE_S", 0.0)
+    with ProcessGroup(log_dir=tmp_path / "logs") as g:
+        env = {"PYTHONPATH": os.pathsep.join([str(REPO), str(tmp_path)])}
+        g.start("probe", "broken_probe", zenoh=False, env=env)
+        g.wait_log("probe", "main")
+        standbys = up._Standbys(g, ["probe"], {"probe"})
+        started: set[int] = set()
+
+        def poll() -> bool:
+            standbys.poll({"probe"})
+            sb = g.standby("probe")
+            if sb is not None:
+                started.add(sb.pid)
+            return "no more standbys" in capsys.readouterr().out
+
+        wait_until(poll, timeout_s=60, interval_s=0.05)
+        for _ in range(20):  # given up: no standby started again, nothing said again
+            standbys.poll({"probe"})
+        assert "no more standbys" not in capsys.readouterr().out
+        assert len(started) == up.STANDBY_MAX_FAILURES
+        assert g.returncode("probe") is None  # the service itself runs on
