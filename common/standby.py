@@ -22,6 +22,13 @@ The protocol, with the launcher (``services.launcher.ProcessGroup.start_standby`
    from its time in standby.
 3. End of file on stdin (the launcher closed it or died) or any other line: it exits 0
    without running anything. SIGTERM ends it as it ends any process (nothing to clean).
+
+A standby holds the code it imported. If a source file of those imports, outside the
+interpreter's own prefixes (so the project's code, not the installed libraries), has
+changed on disk by the time of the ``go``, the standby says so and execs
+``python -m MODULE ARG ...`` instead: a cold start with the new code, in the same
+process (the pid the launcher holds stays the service's), rather than the old modules
+under a new ``__main__``.
 """
 
 from __future__ import annotations
@@ -62,6 +69,43 @@ def woken_since() -> tuple[float, float] | None:
     return time.clock_gettime(time.CLOCK_BOOTTIME) - boot_s, time.process_time() - cpu_s
 
 
+def _own_sources() -> dict[str, int]:
+    """``st_mtime_ns`` of the source of every imported module outside the interpreter's
+    prefixes (its standard library and the installed packages)."""
+    prefixes = tuple({os.path.join(os.path.realpath(p), "") for p in (sys.prefix, sys.base_prefix, sys.exec_prefix)})
+    sources = {}
+    for mod in list(sys.modules.values()):
+        path = getattr(mod, "__file__", None)
+        if not isinstance(path, str):
+            continue
+        path = os.path.realpath(path)
+        if path.startswith(prefixes):
+            continue
+        try:
+            sources[path] = os.stat(path).st_mtime_ns
+        except OSError:
+            continue
+    return sources
+
+
+def _changed(sources: dict[str, int]) -> str | None:
+    """The first of ``sources`` that is no longer as it was (changed or gone), or None."""
+    for path, mtime_ns in sources.items():
+        try:
+            if os.stat(path).st_mtime_ns != mtime_ns:
+                return path
+        except OSError:
+            return path
+    return None
+
+
+def _cold_command(module: str, args: list[str]) -> list[str]:
+    """This interpreter with its own flags (``-u``, ``-X``...), running ``-m module args``."""
+    orig = list(getattr(sys, "orig_argv", None) or [sys.executable])
+    flags = orig[1:orig.index("-m")] if "-m" in orig else []
+    return [sys.executable, *flags, "-m", module, *args]
+
+
 def main(argv: list[str]) -> int:
     if not argv:
         print("usage: python -m common.standby MODULE [ARG ...]", file=sys.stderr)
@@ -72,6 +116,7 @@ def main(argv: list[str]) -> int:
     # what it imported stays; the module itself runs afresh as __main__, as -m runs it
     # (runpy warns of a __main__ module already imported)
     del sys.modules[imported]
+    sources = _own_sources()
     print(STANDBY_READY, flush=True)
     line = sys.stdin.buffer.readline()
     if line.strip() != GO:
@@ -80,6 +125,11 @@ def main(argv: list[str]) -> int:
     os.dup2(devnull, 0)
     os.close(devnull)
     os.environ[WOKEN_ENV] = f"{time.clock_gettime(time.CLOCK_BOOTTIME)!r},{time.process_time()!r}"
+    stale = _changed(sources)
+    if stale is not None:
+        print(f"standby: {stale} changed on disk since the standby's imports: starting {module} afresh",
+              flush=True)
+        os.execv(sys.executable, _cold_command(module, args))
     sys.argv = [module, *args]
     runpy.run_module(module, run_name="__main__", alter_sys=True)
     return 0

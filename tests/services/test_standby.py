@@ -86,6 +86,26 @@ def test_a_restart_wakes_the_standby_which_runs_the_module_without_importing_aga
     assert group.returncode("probe") is None
 
 
+def test_a_standby_whose_code_changed_on_disk_starts_afresh_in_its_own_process(
+    group: ProcessGroup, tmp_path: Path
+) -> None:
+    standby_pid = group.start_standby("probe")
+    assert standby_pid is not None
+    wait_until(lambda: STANDBY_READY in _log(group), timeout_s=20)
+    lib = tmp_path / "standby_probe_lib.py"
+    lib.write_text(_LIB.replace("lib imported", "lib v2 imported"))
+    os.utime(lib, ns=(lib.stat().st_atime_ns, lib.stat().st_mtime_ns + 10**9))  # a coarse clock
+    _kill(group)
+
+    assert group.restart("probe", "test") == standby_pid
+    expected = f"main in {standby_pid} argv ['--x', '1'] stdin /dev/null standby True"
+    wait_until(lambda: expected in _log(group), timeout_s=20)
+    log = _log(group)
+    assert f"standby: {lib} changed on disk since the standby's imports" in log
+    assert f"lib v2 imported in {standby_pid}" in log  # the new code, imported afresh
+    assert group.returncode("probe") is None
+
+
 def test_a_dead_standby_gives_way_to_a_fresh_start(group: ProcessGroup) -> None:
     standby_pid = group.start_standby("probe")
     assert standby_pid is not None
