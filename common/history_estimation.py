@@ -42,7 +42,9 @@ play. A load change of more than twice the half-width is a reversal as before.
 A template registered under a residual load f_l0 (radius a0) shows each
 candidate's displacement relative to the one it had then: the bank is loaded
 monotonically to (a0, f_l0) first, and each candidate's own delta0 is added back
-through the exact eccentricity relation, so no linearisation is assumed.
+to the measured displacement since the template (in metres: the template's offset
+is subtracted in pixels, services/estimator/template.py), so no linearisation is
+assumed.
 
 Pure: numpy only, no I/O, no clocks (the caller passes the stamps).
 """
@@ -191,7 +193,7 @@ class HistoryEstimator:
         self.score = np.zeros((len(FAMILIES), s.candidates))
         self.weight = 0.0
         self._last_stamp_s: float | None = None
-        self._ecc0 = np.zeros((len(FAMILIES), s.candidates))  # each candidate's template eccentricity
+        self._delta0 = np.zeros((len(FAMILIES), s.candidates))  # each candidate's delta at the template
         self.registered = False
         self._last_state: tuple[float, float] | None = None  # (a, f_l) of the last step
         self._leg = 1.0  # the direction the play's output last moved in (+1 loading, -1 unloading)
@@ -215,8 +217,7 @@ class HistoryEstimator:
         template), reached by loading monotonically from zero."""
         self.rows = SpringRows(self.finger, self.mu, self.settings.springs)
         a0 = contact_radius_m
-        delta0 = np.stack([self.rows.step(a0, load_n), self._cattaneo(a0, load_n)])
-        self._ecc0 = eccentricity_of_offset_v(delta0 / a0) if a0 > 0 else np.zeros_like(delta0)
+        self._delta0 = np.stack([self.rows.step(a0, load_n), self._cattaneo(a0, load_n)])
         self._start_play(a0, load_n)
         self.score[:] = 0.0
         self.weight = 0.0
@@ -387,8 +388,9 @@ class HistoryEstimator:
         self._advance(a, load_n, path, PLAY_SIGMAS * max(force_noise_n, self.load_noise_n()))
         memory, memory_sliding = self._at_load(a, load_n)
         predicted = np.stack([memory, self._cattaneo(a, load_n)])  # (families, K)
-        # the measured delta as each candidate reads it: the template's own offset added back
-        measured = a * offset_of_eccentricity_v(eccentricity_along_load + self._ecc0)
+        # the measured delta as each candidate reads it: its own delta at the template added back
+        displacement = a * float(offset_of_eccentricity_v(np.asarray(eccentricity_along_load)))
+        measured = displacement + self._delta0
         # noise of the residual: the camera, the load through the contact's compliance,
         # and the model's own error. One variance for every candidate, taken at the
         # last fit: a variance that differed by candidate would favour the candidates

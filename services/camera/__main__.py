@@ -54,6 +54,8 @@ _FLAGS = {
     "blur_px": Flag("Gaussian blur sigma, px"),
     "seed": Flag("noise seed"),
     "truth_timeout_s": Flag("stop rendering when sim/truth is older than this, s"),
+    "dot_offset_x_m": Flag("where the finger's dot is drawn from its apex, x, m"),
+    "dot_offset_y_m": Flag("where the finger's dot is drawn from its apex, y, m"),
 }
 
 

@@ -15,6 +15,7 @@ or a repeated image in place of a new one.
 from __future__ import annotations
 
 import importlib
+import math
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
@@ -169,6 +170,9 @@ class SimCameraConfig(CameraConfig):
     ``noise_std``: standard deviation of additive Gaussian noise, grey levels (>= 0).
     ``blur_px``: standard deviation of a Gaussian blur, pixels (>= 0, 0 = none).
     ``seed``: seed of the noise generator, for repeatable runs.
+    ``dot_offset_x_m``, ``dot_offset_y_m``: where the finger's dot is drawn from its
+    apex, m on the image axes (0: on the apex). A hand-drawn dot is never exactly
+    there; the contact grows around the apex, not around the dot.
     ``truth_timeout_s``: after this long without ``sim/truth`` the camera stops
     rendering (a stale world is not passed off as a new capture), seconds (> 0).
     """
@@ -180,6 +184,8 @@ class SimCameraConfig(CameraConfig):
     blur_px: float = 0.8
     seed: int = 0
     truth_timeout_s: float = 1.0
+    dot_offset_x_m: float = 0.0
+    dot_offset_y_m: float = 0.0
 
     def validate(self) -> None:
         super().validate()
@@ -195,6 +201,10 @@ class SimCameraConfig(CameraConfig):
             raise ConfigError(f"blur_px {self.blur_px!r} out of range [0, 50] pixels")
         if not self.truth_timeout_s > 0.0:
             raise ConfigError(f"truth_timeout_s {self.truth_timeout_s!r} must be > 0")
+        for name in ("dot_offset_x_m", "dot_offset_y_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and abs(value) <= 0.01):
+                raise ConfigError(f"{name} {value!r} out of range [-0.01, 0.01] m")
 
 
 class Camera(ABC):

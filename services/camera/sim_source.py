@@ -79,11 +79,13 @@ def render_truth(truth: Any, config: SimCameraConfig, rng: np.random.Generator) 
     centre_x = (config.width - 1) / 2.0
     centre_y = (config.height - 1) / 2.0
     dot = (centre_x + slip_px * ux, centre_y + slip_px * uy)
+    # the contact is centred on the apex, the dot drawn dot_offset from it
+    d0x, d0y = config.dot_offset_x_m * ppm, config.dot_offset_y_m * ppm
     return render_contact(
         width=config.width,
         height=config.height,
         radius_px=radius_m * ppm,
-        offset_px=(delta_px * ux, delta_px * uy),
+        offset_px=(delta_px * ux - d0x, delta_px * uy - d0y),
         dot_px=dot,
         blur_sigma_px=config.blur_px,
         noise_sigma=config.noise_std,

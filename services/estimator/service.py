@@ -788,10 +788,9 @@ class EstimatorService:
         a_m = self._radius_m(p.measurement)
         t = self.template
         # the eccentricity against the template itself: the history adds each candidate's
-        # own offset of the template back (exact, where the template's compensation is
-        # the small-load form)
-        e0 = t.residual_eccentricity if t is not None else (0.0, 0.0)
-        ex, ey = p.ecc[0] - e0[0], p.ecc[1] - e0[1]
+        # own displacement at the template back (exact, where the template's
+        # compensation is the small-load form)
+        ex, ey = t.relative_eccentricity(p.measurement) if t is not None else p.ecc
         reason: str | None = None
         if not all(math.isfinite(v) for v in (ex, ey, a_m, f_l)):
             reason = "non_finite_input"

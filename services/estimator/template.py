@@ -8,11 +8,15 @@ Three parts, all without I/O except the store's two functions:
   loads Cattaneo-Mindlin's displacement is delta0 = (2 - nu) f_l0 / (8 G a0),
   whatever mu (``common.physics.compliance_m_per_n``), along the load; the image
   axes are the wrench's x and y (services/camera/sim_source.py), so the template's
-  contact centre sits delta0 (a vector) from its dot and the template's own,
-  absolute eccentricity is f(delta0 / a0) per axis, f the disc relation of
-  ``common.physics.eccentricity_of_offset`` (or 4 x / pi with the ``linear``
-  model). A target's eccentricity against the template is its absolute one minus
-  the template's, so ``eccentricity()`` adds that back: the rest of the estimator
+  contact centre sits delta0 (a vector) from where an unloaded one would. Each
+  disc's offset from its dot is read in pixels, a f^-1(S_x / S) per axis (f the
+  disc relation of ``common.physics.eccentricity_of_offset``, or 4 x / pi with the
+  ``linear`` model, a = sqrt(S / pi) its own radius), and the template's is
+  subtracted in pixels (``displacement_px``), not as a normalised eccentricity: a dot
+  drawn off the finger's apex keeps its offset in metres as the contact grows, and
+  eqs. 14-15's difference S_tx / S_t - S_sx / S_s would leave d0 (1 - a / a0) of it
+  in every displacement (docs/physics.md, "The template"). ``eccentricity()`` then
+  adds delta0 back and gives f((d + delta0) / a) per axis: the rest of the estimator
   sees the eccentricity against an unloaded contact. The small-load form is exact
   as phi0 -> 0 and overstates nothing: at phi0 = f_l0 / (mu f_g) = 0.15 the true
   delta0 is 2.7 % larger than it assumes (the bracket 1 - (1 - phi)^(2/3) against
@@ -51,14 +55,14 @@ import os
 import tempfile
 from collections import deque
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from common.config import RigSettings
-from common.physics import compliance_m_per_n, eccentricity_of_offset
+from common.physics import compliance_m_per_n, eccentricity_of_offset, offset_of_eccentricity
 from common.state import state_path
 from common.vision import ContactMeasurement, Template
 
@@ -95,6 +99,18 @@ def _offset_eccentricity(x: float, model: str) -> float:
     return eccentricity_of_offset(x) if model == "exact" else 4.0 * x / math.pi
 
 
+def _eccentricity_offset(e: float, model: str) -> float:
+    """The inverse of ``_offset_eccentricity``: x = delta / a from e (|e| clipped to 1)."""
+    e = max(-1.0, min(1.0, e))
+    return offset_of_eccentricity(e) if model == "exact" else math.pi * e / 4.0
+
+
+def _offset_px(m: ContactMeasurement, model: str) -> tuple[float, float]:
+    """The contact centre's offset from the dot, px per axis: a f^-1(S_x / S), a = sqrt(S / pi)."""
+    a = math.sqrt(m.area_px / math.pi)
+    return a * _eccentricity_offset(m.sx / m.area_px, model), a * _eccentricity_offset(m.sy / m.area_px, model)
+
+
 @dataclass(frozen=True)
 class RegisteredTemplate:
     """The template in use and the load it was taken under (see the module docstring).
@@ -118,19 +134,6 @@ class RegisteredTemplate:
     pixels_per_m: float
     eccentricity_model: str = "exact"
     registered_as: str | None = None
-    _ecc0: tuple[float, float] = field(init=False, repr=False)
-
-    def __post_init__(self) -> None:
-        a0 = self.contact_radius_m
-        dx, dy = self.residual_displacement_vector_m
-        ecc0 = (0.0, 0.0)
-        if a0 > 0:
-            # beyond |x| = 1 the dot would lie outside the template's contact, which the
-            # analysis refuses: a residual that large cannot come from a measured template
-            xs = (max(-1.0, min(1.0, dx / a0)), max(-1.0, min(1.0, dy / a0)))
-            ecc0 = (_offset_eccentricity(xs[0], self.eccentricity_model),
-                    _offset_eccentricity(xs[1], self.eccentricity_model))
-        object.__setattr__(self, "_ecc0", ecc0)
 
     @classmethod
     def build(cls, template: Template, source: str, stamp_ns: int, residual_force_n: tuple[float, float],
@@ -171,16 +174,32 @@ class RegisteredTemplate:
         """|delta0| = (2 - nu) |f_l0| / (8 G a0), m."""
         return self.finger_compliance_m_per_n * self.residual_load_n
 
-    @property
-    def residual_eccentricity(self) -> tuple[float, float]:
-        """The template's absolute eccentricity f(delta0 / a0), per axis."""
-        return self._ecc0
+    def displacement_px(self, target: ContactMeasurement) -> tuple[float, float]:
+        """How far ``target``'s contact centre moved from its dot since the template, px
+        per axis: each disc's offset at its own radius, the template's subtracted."""
+        model = self.eccentricity_model
+        tx, ty = _offset_px(target, model)
+        sx, sy = _offset_px(self.template.measurement, model)
+        return tx - sx, ty - sy
+
+    def _eccentricity_of(self, target: ContactMeasurement, dx_px: float, dy_px: float) -> tuple[float, float]:
+        a = math.sqrt(target.area_px / math.pi)
+        model = self.eccentricity_model
+        return (_offset_eccentricity(max(-1.0, min(1.0, dx_px / a)), model),
+                _offset_eccentricity(max(-1.0, min(1.0, dy_px / a)), model))
+
+    def relative_eccentricity(self, target: ContactMeasurement) -> tuple[float, float]:
+        """(e_x, e_y) of ``target`` against the template's state, its residual load not
+        added back: f(d / a) of ``displacement_px`` at the target's radius a."""
+        return self._eccentricity_of(target, *self.displacement_px(target))
 
     def eccentricity(self, target: ContactMeasurement) -> tuple[float, float]:
-        """(e_x, e_y) of ``target`` against an unloaded contact: against the template,
-        plus the template's own eccentricity under its residual load."""
-        ex, ey = self.template.eccentricity(target)
-        return ex + self._ecc0[0], ey + self._ecc0[1]
+        """(e_x, e_y) of ``target`` against an unloaded contact: f((d + delta0) / a) per
+        axis, d the displacement since the template, delta0 the template's own under
+        its residual load."""
+        dx, dy = self.displacement_px(target)
+        d0x, d0y = self.residual_displacement_vector_m
+        return self._eccentricity_of(target, dx + d0x * self.pixels_per_m, dy + d0y * self.pixels_per_m)
 
     def describe(self, now_ns: int) -> dict[str, Any]:
         """The status fields: source, age_s, load_n, displacement_m, radius and frames."""

@@ -113,7 +113,8 @@ def _estimator_args(scn: Scenario) -> list[str]:
 def _camera_args(scn: Scenario) -> list[str]:
     c = scn.camera
     return ["--source", "sim", "--fps", repr(c.fps), "--pixels-per-m", repr(c.pixels_per_m),
-            "--noise-std", repr(c.noise_std), "--blur-px", repr(c.blur_px), "--seed", str(scn.seed)]
+            "--noise-std", repr(c.noise_std), "--blur-px", repr(c.blur_px), "--seed", str(scn.seed),
+            "--dot-offset-x-m", repr(c.dot_offset_x_m), "--dot-offset-y-m", repr(c.dot_offset_y_m)]
 
 
 class _Watch:

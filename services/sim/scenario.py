@@ -90,7 +90,9 @@ def run_lockstep(
         bus.add(rig)
         cam = scn.camera
         bus.add(CameraService(SimCameraConfig(fps=cam.fps, pixels_per_m=cam.pixels_per_m,
-                                              noise_std=cam.noise_std, blur_px=cam.blur_px, seed=scn.seed)))
+                                              noise_std=cam.noise_std, blur_px=cam.blur_px, seed=scn.seed,
+                                              dot_offset_x_m=cam.dot_offset_x_m,
+                                              dot_offset_y_m=cam.dot_offset_y_m)))
         bus.add(EstimatorService(EstimatorSettings(rig=scn.estimator_rig, slip_method=scn.slip_method)))
         if with_controller:
             bus.add(ControllerService(scn.controller))

@@ -37,6 +37,8 @@ class CameraSettings:
     pixels_per_m: float = 3500.0
     noise_std: float = 2.0
     blur_px: float = 0.8
+    dot_offset_x_m: float = 0.0  # the dot drawn off the finger's apex, m (image axes)
+    dot_offset_y_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -177,6 +179,8 @@ def load_scenario(name_or_file: str, overrides: argparse.Namespace | None = None
         pixels_per_m=float(cam_t.get("pixels_per_m", 3500.0)),
         noise_std=float(cam_t.get("noise_std", 2.0)),
         blur_px=float(cam_t.get("blur_px", 0.8)),
+        dot_offset_x_m=float(cam_t.get("dot_offset_x_m", 0.0)),
+        dot_offset_y_m=float(cam_t.get("dot_offset_y_m", 0.0)),
     )
     law = o.law or ctl_t.get("law", "paper")
     if law not in LAWS:

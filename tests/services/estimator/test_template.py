@@ -10,9 +10,15 @@ import pytest
 
 from common.config import RigSettings, VisionSettings
 from common.estimation import estimate_slip
-from common.physics import Finger, contact_radius_m, displacement_m
+from common.physics import (
+    Finger,
+    contact_radius_m,
+    displacement_m,
+    eccentricity_of_offset,
+    offset_of_eccentricity,
+)
 from common.render import render_contact
-from common.vision import Template, analyze_contact
+from common.vision import ContactMeasurement, Template, analyze_contact
 from services.estimator import template as tpl
 from services.estimator.template import Candidate, RegisteredTemplate, Registrar, TemplateStoreError
 
@@ -56,8 +62,38 @@ def test_no_residual_load_changes_nothing():
     t = Template.from_frames([_image(0.0, k) for k in range(3)])
     reg = RegisteredTemplate.build(t, tpl.REGISTERED, 1, (0.0, 0.0), RIG)
     m = analyze_contact(_image(1e-3, 7))
-    assert reg.eccentricity(m) == t.eccentricity(m)
+    assert reg.eccentricity(m) == reg.relative_eccentricity(m)
+    # at the template's own size, with its dot on the centre, eqs. 14-15's difference
+    assert reg.eccentricity(m) == pytest.approx(t.eccentricity(m), abs=1e-4)
     assert reg.residual_displacement_m == 0.0
+
+
+@pytest.mark.parametrize("grip_n", [8.0, 14.0, 28.0])
+def test_a_dot_off_the_apex_is_subtracted_in_pixels_at_any_contact_size(grip_n: float) -> None:
+    """The contact is centred on the apex and the dot drawn d0 from it: the displacement
+    since a template at 5 N is the true one at any grip, where the normalised
+    difference of eqs. 14-15 carries d0 (1 - a / a0) of the offset."""
+    d0_px = (0.0, 0.3e-3 * PPM)  # 0.3 mm along y: 1.05 px
+    a0_px = contact_radius_m(5.0, FINGER) * PPM
+    a_px = contact_radius_m(grip_n, FINGER) * PPM
+    delta_px = 2.5
+
+    def disc(radius_px: float, delta: float) -> ContactMeasurement:
+        return analyze_contact(render_contact(radius_px=radius_px, offset_px=(-d0_px[0], delta - d0_px[1]),
+                                              blur_sigma_px=0.8))
+
+    reg = RegisteredTemplate.build(Template.from_frames([render_contact(
+        radius_px=a0_px, offset_px=(-d0_px[0], -d0_px[1]), blur_sigma_px=0.8)]), tpl.REGISTERED, 1, (0.0, 0.0), RIG)
+    target = disc(a_px, delta_px)
+    dx, dy = reg.displacement_px(target)
+    assert dy == pytest.approx(delta_px, abs=0.01)
+    assert dx == pytest.approx(0.0, abs=0.01)
+    # the eccentricity the estimator inverts is that displacement at the target's radius
+    a_t = (target.area_px / np.pi) ** 0.5
+    assert reg.eccentricity(target)[1] == pytest.approx(eccentricity_of_offset(delta_px / a_t), abs=1e-4)
+    # the normalised difference: off by d0 (1 - a / a0) wherever the size changed
+    normalised_px = a_t * offset_of_eccentricity(reg.template.eccentricity(target)[1])
+    assert normalised_px - delta_px == pytest.approx(-d0_px[1] * (1 - a_t / a0_px), abs=0.02)
 
 
 def _candidates(loads_n: list[float], moved_px: list[float] | None = None, dt_s: float = 0.04) -> list[Candidate]:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import bisect
+import dataclasses
 import math
 
 import numpy as np
@@ -98,3 +99,28 @@ def test_a_load_cycle_on_a_contact_with_memory(tmp_path, method: str, bound: flo
         assert result.summary.gross_slip_events == 0
     else:
         assert rms > 0.1  # the baseline the history method is measured against
+
+
+@pytest.mark.parametrize(("axis", "offset_m"), [("y", 0.3e-3), ("y", -0.3e-3), ("x", 0.3e-3)])
+def test_a_dot_drawn_off_the_apex_leaves_the_estimate_right(tmp_path, axis: str, offset_m: float) -> None:
+    """A hand-drawn dot 0.3 mm off the finger's apex, along the load (y) or across it
+    (x): the template is registered at the 5 N start-up grip, the load step comes at a
+    larger contact, and the template's offset is subtracted in pixels, so the
+    estimate does not read d0 (1 - a / a0) as displacement (with eqs. 14-15's
+    normalised difference, at +0.3 mm along y: the grip ran to its 60 N ceiling, 4.4
+    times the ideal, and no estimate on the plateau was valid; docs/experiments.md)."""
+    scn = load_scenario("demo", _overrides(duration=9.0))
+    camera = dataclasses.replace(scn.camera, **{f"dot_offset_{axis}_m": offset_m})
+    scn = dataclasses.replace(scn, camera=camera)
+    result = run(scn, tmp_path / f"dot-{axis}.mcap", lockstep=True, progress=False)
+    errors, _ = _errors(result.mcap)
+    assert len(errors) > 100
+    rms = math.sqrt(float(np.mean(errors**2)))
+    step = result.summary.steps[0]
+    bias = step.plateau_bias
+    ratio = step.final_grip_force_n / step.ideal_grip_force_n
+    print(f"dot {offset_m * 1e3:+.1f} mm along {axis}: RMS {rms:.4f}, plateau bias {bias:+.4f}, f_g / ideal {ratio:.3f}")
+    assert rms <= 0.03
+    assert bias is not None and abs(bias) <= 0.015
+    assert 0.9 <= ratio <= 1.1
+    assert result.summary.gross_slip_events == 0
