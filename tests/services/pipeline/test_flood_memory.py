@@ -57,6 +57,7 @@ from tests.services.pipeline.test_bad_input import (
 ROUND = 10_000
 ROUNDS = 2
 GROWTH_BOUND = 0.10  # RSS after round 2 within 10 % of after round 1
+SETTLED_BYTES = 1 << 20  # the recorder's backlog counts as written below 1 MiB: see where it is waited for
 # Who rejects what: the keys each service of the sim profile subscribes.
 SUBSCRIBED = {
     "camera": (keys.SIM_TRUTH,),
@@ -226,9 +227,12 @@ def test_two_floods_of_bad_payloads_are_counted_and_memory_stays_bounded(
             counted_s = time.monotonic() - started
             closed = links.closes()[closed_before:]
             assert not closed, f"round {n}: links closed during the flood (counts exact by chance?): {closed}"
-            # The recorder writes all of it: wait for its writer's backlog to drain.
-            rec = wait_until(lambda: (st := stats(session, rig_name, "recorder"))["queued_bytes"] == 0 and st,
-                             180.0, 0.5, what=f"round {n}: the recorder's backlog written")  # fmt: skip
+            # The recorder writes all of it: wait for its writer's backlog to drain, down to
+            # what the rig's own traffic leaves between two of the writer's takes (it takes
+            # what was queued every WRITER_POLL_S, 0.1 s: some 0.2 MB at the rig's 2 MB/s,
+            # so a status seldom reads 0 exactly, and round 2 waited 180 s for one).
+            rec = wait_until(lambda: (st := stats(session, rig_name, "recorder"))["queued_bytes"] <= SETTLED_BYTES
+                             and st, 180.0, 0.5, what=f"round {n}: the recorder's backlog written")  # fmt: skip
             est = stats(session, rig_name, "estimator")
             # The allocator hands memory back at idle (the runtime's malloc_trim, every
             # 5 s at most): wait for each RSS to stop falling (no new low, by 1 MB or
