@@ -43,14 +43,13 @@ import numpy as np
 import zenoh
 
 from bench.pacing import paced
-from bench.processes import alive_services, start_router
+from bench.processes import alive_services, start_router, wait_matched
 from common import keys
 from common.messages import CurrentCommand, SlipEstimate, Wrench, decode, encode
 from common.transport import add_common_args, zenoh_config_from_args
 from tests.conftest import (
     ProcessManager,
     find_free_port,
-    has_subscribers,
     loopback_config,
     wait_until,
 )
@@ -75,19 +74,13 @@ def _estimate(seq: int, stamp_ns: int) -> SlipEstimate:
                         phi_std=0.005)
 
 
-def _wait_matched(pub: zenoh.Publisher, timeout_s: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not has_subscribers(pub) and time.monotonic() < deadline:
-        time.sleep(0.01)
-
-
 # ---------------------------------------------------------------------------- publishers
 
 
 def publish_wrenches(args: argparse.Namespace) -> None:
     with zenoh.open(zenoh_config_from_args(args)) as session:
         pub = session.declare_publisher(keys.full_key(args.rig, keys.WRENCH), encoding="application/msgpack")
-        _wait_matched(pub)
+        wait_matched(pub)
         for i in paced(args.rate_hz, args.count):
             pub.put(encode(_wrench(i, time.time_ns())))  # stamped just before it is put
         pub.undeclare()
@@ -97,7 +90,7 @@ def publish_bare(args: argparse.Namespace) -> None:
     payload = bytearray(len(encode(_wrench(0, time.time_ns()))))  # a Wrench's size
     with zenoh.open(zenoh_config_from_args(args)) as session:
         pub = session.declare_publisher(keys.full_key(args.rig, BARE_KEY), encoding="application/msgpack")
-        _wait_matched(pub)
+        wait_matched(pub)
         for i in paced(args.rate_hz, args.count):
             struct.pack_into("<qq", payload, 0, time.time_ns(), i)
             pub.put(bytes(payload))
@@ -216,10 +209,12 @@ def _chain(manager: ProcessManager, endpoint: str, rate_hz: float, count: int, s
         first_ns = time.time_ns()
         try:
             assert wrenches.wait(count / rate_hz + 30) == 0, wrenches.output()
-            time.sleep(0.2)  # the last commands on their way
         finally:
             stop.set()
             feeder.join(5.0)
+        # the last commands on their way: wait until none has come for 0.1 s
+        wait_until(lambda: commands and time.time_ns() - commands[-1][0] > 100_000_000, 10.0, 0.02,
+                   what="the controller's last commands")
         assert controller.stop(signal.SIGINT) == 0, controller.output()
         sub.undeclare()
         estimates.undeclare()

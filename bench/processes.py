@@ -9,11 +9,12 @@ runs start theirs through ``services.launcher.ProcessGroup``.
 from __future__ import annotations
 
 import socket
+import time
 
 import zenoh
 
 from common import keys
-from tests.conftest import ProcessManager, ServiceProcess, wait_until
+from tests.conftest import ProcessManager, ServiceProcess, has_subscribers, wait_until
 
 
 def start_router(manager: ProcessManager, endpoint: str) -> ServiceProcess:
@@ -39,3 +40,11 @@ def alive_services(session: zenoh.Session, rig: str) -> set[str]:
         if reply.ok is not None:
             got.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
     return got
+
+
+def wait_matched(pub: zenoh.Publisher, timeout_s: float = 10.0) -> None:
+    """Wait until a subscriber is known to match ``pub`` (so no first message is lost),
+    ``timeout_s`` at most (a publisher then goes on regardless)."""
+    deadline = time.monotonic() + timeout_s
+    while not has_subscribers(pub) and time.monotonic() < deadline:
+        time.sleep(0.01)

@@ -74,7 +74,7 @@ from bench import results
 from bench.dora.dataflow import dora_cli, dora_env, write_dataflow
 from bench.pacing import paced
 from bench.proc_cpu import CpuSampler
-from bench.processes import alive_services, start_router
+from bench.processes import alive_services, start_router, wait_matched
 from common import keys
 from common.messages import CurrentCommand, Frame, SlipEstimate, decode, encode
 from common.transport import add_common_args, zenoh_config, zenoh_config_from_args
@@ -90,7 +90,6 @@ from common.tuning import (
 from tests.conftest import (
     ProcessManager,
     find_free_port,
-    has_subscribers,
     loopback_config,
     wait_until,
 )
@@ -124,19 +123,12 @@ SOURCE_FLAGS = {"default": [], "tuned": ["--rt-priority", "10", *OTHER_PIN]}
 
 
 
-def _wait_matched(pub: zenoh.Publisher, timeout_s: float = 10.0) -> None:
-    """Wait until a subscriber is known to match ``pub`` (so no first message is lost)."""
-    deadline = time.monotonic() + timeout_s
-    while not has_subscribers(pub) and time.monotonic() < deadline:
-        time.sleep(0.01)
-
-
 def publish_frames(args: argparse.Namespace) -> None:
     neutral = [case.render_frame(k) for k in range(case.NEUTRAL_FRAMES)]
     loaded = case.render_frame(LOADED_K)
     with zenoh.open(zenoh_config_from_args(args)) as session:
         pub = session.declare_publisher(keys.full_key(args.rig, keys.FRAME), encoding="application/msgpack")
-        _wait_matched(pub)
+        wait_matched(pub)
         for i in paced(args.fps, args.count):
             image = neutral[i] if i < len(neutral) else loaded
             pub.put(encode(Frame.from_image(image, time.time_ns(), seq=i)))  # stamped at publication
@@ -147,7 +139,7 @@ def publish_bare(args: argparse.Namespace) -> None:
     payload = bytearray(np.random.default_rng(0).integers(0, 256, FRAME_BYTES, dtype=np.uint8).tobytes())
     with zenoh.open(zenoh_config_from_args(args)) as session:
         pub = session.declare_publisher(keys.full_key(args.rig, "bench/bare"), encoding="application/msgpack")
-        _wait_matched(pub)
+        wait_matched(pub)
         for i in paced(args.fps, args.count):
             struct.pack_into("<qq", payload, 0, time.time_ns(), i)
             pub.put(bytes(payload))

@@ -60,7 +60,7 @@ import numpy as np
 
 from common.errors import ConfigError
 from common.mdr import EXTENT_RADII, SpringRows, stiffness_ratio
-from common.physics import Finger
+from common.physics import Finger, offset_of_eccentricity
 
 #: a chi2 per frame above this says the model does not fit: phi_std counts the frames as one
 MISFIT_CHI2 = 4.0
@@ -96,23 +96,6 @@ _MEDIAN_ABS_DIFF = math.sqrt(2.0) * 0.674490
 #: how the estimator may estimate phi: from the contact's history (this module) or by
 #: the per-frame inversion of common.estimation (the paper's)
 SLIP_METHODS = ("history", "inversion")
-
-#: the exact disc relation e = (2/pi) (asin x + x sqrt(1 - x^2)), tabulated for a
-#: vectorised inverse (linear interpolation: error below 1e-9 in x on |x| <= 0.95)
-_X_TABLE = np.linspace(0.0, 1.0, 40_001)
-_E_TABLE = (2.0 / math.pi) * (np.arcsin(_X_TABLE) + _X_TABLE * np.sqrt(1.0 - _X_TABLE**2))
-
-
-def eccentricity_of_offset_v(x: np.ndarray) -> np.ndarray:
-    """The disc relation, vectorised, odd in x; |x| is clipped to 1."""
-    ax = np.minimum(np.abs(x), 1.0)
-    return np.sign(x) * (2.0 / math.pi) * (np.arcsin(ax) + ax * np.sqrt(1.0 - ax * ax))
-
-
-def offset_of_eccentricity_v(e: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`eccentricity_of_offset_v`, vectorised; |e| is clipped to 1."""
-    return np.sign(e) * np.interp(np.minimum(np.abs(e), 1.0), _E_TABLE, _X_TABLE)
-
 
 @dataclass(frozen=True)
 class HistorySettings:
@@ -389,7 +372,7 @@ class HistoryEstimator:
         memory, memory_sliding = self._at_load(a, load_n)
         predicted = np.stack([memory, self._cattaneo(a, load_n)])  # (families, K)
         # the measured delta as each candidate reads it: its own delta at the template added back
-        displacement = a * float(offset_of_eccentricity_v(np.asarray(eccentricity_along_load)))
+        displacement = a * offset_of_eccentricity(max(-1.0, min(1.0, eccentricity_along_load)))
         measured = displacement + self._delta0
         # noise of the residual: the camera, the load through the contact's compliance,
         # and the model's own error. One variance for every candidate, taken at the

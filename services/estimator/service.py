@@ -223,8 +223,9 @@ class _Pending:
     stamp_ns: int
     deadline_ns: int
     measurement: ContactMeasurement
-    ecc: tuple[float, float]
+    ecc: tuple[float, float]  # against an unloaded contact (RegisteredTemplate.eccentricity)
     dot_shift_px: float | None
+    relative_ecc: tuple[float, float] | None = None  # against the template's state, its residual not added
     timeout: Timer | None = None  # fires at the deadline; cancelled once resolved
 
 
@@ -615,7 +616,7 @@ class EstimatorService:
         """A measured frame against the template: gross slip, else wait for its wrench
         (until ``deadline_ns``, ``delay_s`` from now when the caller knows it)."""
         assert self.rt is not None and self.template is not None
-        ecc = self.template.eccentricity(measurement)
+        ecc, relative = self.template.eccentricities(measurement)
         shift = None
         if self._last_dot_px is not None:
             shift = math.hypot(measurement.dot_px[0] - self._last_dot_px[0],
@@ -627,7 +628,7 @@ class EstimatorService:
             log.info("gross slip: the dot moved %.2f px since the previous frame", shift)
             self._publish_invalid(seq, stamp_ns, "gross_slip", measurement, ecc, shift)
             return
-        pending = _Pending(seq, stamp_ns, deadline_ns, measurement, ecc, shift)
+        pending = _Pending(seq, stamp_ns, deadline_ns, measurement, ecc, shift, relative_ecc=relative)
         self._pending.append(pending)
         self._resolve_pending()
         if self._pending and self._pending[-1] is pending and self._timeouts is None:  # wake at its deadline
@@ -678,7 +679,8 @@ class EstimatorService:
             m = self._measure(frame.image())
         except ContactImageError:
             return
-        p = _Pending(frame.seq, self.rt.now_ns(), 0, m, template.eccentricity(m), None)
+        ecc, relative = template.eccentricities(m)
+        p = _Pending(frame.seq, self.rt.now_ns(), 0, m, ecc, None, relative_ecc=relative)
         _, aligned = self.buffer.lookup(p.stamp_ns, extrapolate=self._extrapolate)
         if aligned is None:
             aligned = Aligned((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0)
@@ -790,7 +792,7 @@ class EstimatorService:
         # the eccentricity against the template itself: the history adds each candidate's
         # own displacement at the template back (exact, where the template's
         # compensation is the small-load form)
-        ex, ey = t.relative_eccentricity(p.measurement) if t is not None else p.ecc
+        ex, ey = p.relative_ecc if p.relative_ecc is not None else p.ecc
         reason: str | None = None
         if not all(math.isfinite(v) for v in (ex, ey, a_m, f_l)):
             reason = "non_finite_input"

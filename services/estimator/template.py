@@ -55,7 +55,7 @@ import os
 import tempfile
 from collections import deque
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -134,6 +134,15 @@ class RegisteredTemplate:
     pixels_per_m: float
     eccentricity_model: str = "exact"
     registered_as: str | None = None
+    # derived once: the template's own offset from its dot and its residual load's
+    # displacement, px per axis (every frame subtracts and adds them)
+    _offset0_px: tuple[float, float] = field(init=False, repr=False, compare=False)
+    _delta0_px: tuple[float, float] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_offset0_px", _offset_px(self.template.measurement, self.eccentricity_model))
+        d0x, d0y = self.residual_displacement_vector_m
+        object.__setattr__(self, "_delta0_px", (d0x * self.pixels_per_m, d0y * self.pixels_per_m))
 
     @classmethod
     def build(cls, template: Template, source: str, stamp_ns: int, residual_force_n: tuple[float, float],
@@ -177,16 +186,21 @@ class RegisteredTemplate:
     def displacement_px(self, target: ContactMeasurement) -> tuple[float, float]:
         """How far ``target``'s contact centre moved from its dot since the template, px
         per axis: each disc's offset at its own radius, the template's subtracted."""
-        model = self.eccentricity_model
-        tx, ty = _offset_px(target, model)
-        sx, sy = _offset_px(self.template.measurement, model)
-        return tx - sx, ty - sy
+        tx, ty = _offset_px(target, self.eccentricity_model)
+        return tx - self._offset0_px[0], ty - self._offset0_px[1]
 
     def _eccentricity_of(self, target: ContactMeasurement, dx_px: float, dy_px: float) -> tuple[float, float]:
         a = math.sqrt(target.area_px / math.pi)
         model = self.eccentricity_model
         return (_offset_eccentricity(max(-1.0, min(1.0, dx_px / a)), model),
                 _offset_eccentricity(max(-1.0, min(1.0, dy_px / a)), model))
+
+    def eccentricities(self, target: ContactMeasurement) -> tuple[tuple[float, float], tuple[float, float]]:
+        """``(eccentricity(target), relative_eccentricity(target))`` from one reading of
+        the target's offset (the estimator needs both of each frame)."""
+        dx, dy = self.displacement_px(target)
+        d0x, d0y = self._delta0_px
+        return self._eccentricity_of(target, dx + d0x, dy + d0y), self._eccentricity_of(target, dx, dy)
 
     def relative_eccentricity(self, target: ContactMeasurement) -> tuple[float, float]:
         """(e_x, e_y) of ``target`` against the template's state, its residual load not
@@ -197,9 +211,7 @@ class RegisteredTemplate:
         """(e_x, e_y) of ``target`` against an unloaded contact: f((d + delta0) / a) per
         axis, d the displacement since the template, delta0 the template's own under
         its residual load."""
-        dx, dy = self.displacement_px(target)
-        d0x, d0y = self.residual_displacement_vector_m
-        return self._eccentricity_of(target, dx + d0x * self.pixels_per_m, dy + d0y * self.pixels_per_m)
+        return self.eccentricities(target)[0]
 
     def describe(self, now_ns: int) -> dict[str, Any]:
         """The status fields: source, age_s, load_n, displacement_m, radius and frames."""

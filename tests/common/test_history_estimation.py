@@ -15,11 +15,7 @@ import numpy as np
 import pytest
 
 from common.estimation import estimate_from_displacement
-from common.history_estimation import (
-    HistoryEstimator,
-    eccentricity_of_offset_v,
-    offset_of_eccentricity_v,
-)
+from common.history_estimation import HistoryEstimator
 from common.mdr import SpringRows, cattaneo_displacement_m
 from common.physics import Finger, contact_radius_m, eccentricity_of_offset, offset_of_eccentricity
 
@@ -132,13 +128,6 @@ def test_phi_std_grows_when_the_model_and_the_data_disagree() -> None:
     assert stiff["chi2"][-1] > 10 * good["chi2"][-1]
     late = slice(-100, None)
     assert np.median(stiff["std"][late]) > 3 * np.median(good["std"][late])
-
-
-def test_the_vectorised_disc_relation_matches_the_scalar_one() -> None:
-    x = np.linspace(-0.95, 0.95, 101)
-    e = eccentricity_of_offset_v(x)
-    assert np.allclose(e, [eccentricity_of_offset(v) for v in x], atol=1e-14)
-    assert np.allclose(offset_of_eccentricity_v(e), x, atol=1e-9)
 
 
 RATE_HZ = 500.0  # the force sensor's samples between frames
